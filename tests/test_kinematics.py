@@ -1,0 +1,207 @@
+"""kinematics.py against MuJoCo's C engine (mj_kinematics, mj_jacSite, mj_forward) and closed forms."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from twmm_jax import kinematics as K
+from twmm_jax import robot as rb
+
+N_CONFIGS = 50
+POS_TOL = 1e-6  # m, float64
+JAC_TOL = 1e-6
+PENDULUM_REL_TOL = 0.10  # eq. (37) vs mj_forward's pitch acceleration
+FD_EPS = 1e-6
+
+
+def _random_state(robot, rng):
+    """A random pose: pitch, heading, arm joints; returns (MjData after mj_kinematics, chain q)."""
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    q0, phi = rng.uniform(-0.6, 0.6), rng.uniform(-np.pi, np.pi)
+    d.qpos[:] = rb.rest_qpos(robot, pitch=q0, phi=phi)
+    d.qpos[:3] = rng.normal(size=3)
+    d.qpos[list(robot.idx.arm_qpos)] = rng.uniform(-np.pi, np.pi, size=6)
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_comPos(m, d)
+    q = np.concatenate([[q0], d.qpos[list(robot.idx.arm_qpos)]])
+    return d, phi, jnp.asarray(q)
+
+
+def _to_robot_frame(phi, v):
+    c, s = np.cos(phi), np.sin(phi)
+    return np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]]) @ v
+
+
+def test_control_point_and_jacobian_match_mujoco(robot):
+    m, g = robot.mj_model, robot.geometry
+    rng = np.random.default_rng(1)
+    i = robot.idx
+    dofs = [i.root_qvel + 4] + list(i.arm_qvel[:4])  # body-frame pitch rate, then q1..q4
+    for _ in range(N_CONFIGS):
+        d, phi, q = _random_state(robot, rng)
+        base = d.qpos[:3]
+        for site, f in ((i.cp_site, K.control_point), (i.ee_site, K.end_effector)):
+            np.testing.assert_allclose(f(g, q), _to_robot_frame(phi, d.site_xpos[site] - base), atol=POS_TOL)
+        jacp = np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jacp, None, i.cp_site)
+        np.testing.assert_allclose(K.jacobian_m(g, q), _to_robot_frame(phi, jacp[:, dofs]), atol=JAC_TOL)
+        # the manipulator COG (17) against MuJoCo's subtree COM of link 1
+        cog = _to_robot_frame(phi, d.subtree_com[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "link1")] - base)
+        np.testing.assert_allclose(K.manipulator_cog(g, q), cog, atol=POS_TOL)
+
+
+def test_jacobian_closed_form_equals_autodiff(robot):
+    g = robot.geometry
+    q = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, size=7))
+    auto = jax.jacfwd(lambda qm: K.control_point(g, qm))(q[:5])
+    np.testing.assert_allclose(K.jacobian_m(g, q), auto, atol=1e-12)
+
+
+def test_jdot_qdot_matches_finite_difference(robot):
+    g = robot.geometry
+    rng = np.random.default_rng(3)
+    q, qd = jnp.asarray(rng.uniform(-1, 1, 7)), jnp.asarray(rng.uniform(-1, 1, 7))
+    h = 1e-6
+    fd = (K.jacobian_m(g, q + h * qd) - K.jacobian_m(g, q - h * qd)) / (2 * h) @ qd[:5]
+    np.testing.assert_allclose(K.jacobian_m_dot_qdot(g, q, qd), fd, atol=1e-7)
+
+
+def test_weighted_pinv_and_ik(robot):
+    g = robot.geometry
+    q = jnp.asarray(rb.rest_qpos(robot)[[0]])  # placeholder shape
+    q = jnp.concatenate([jnp.array([-0.3]), jnp.asarray(rb.rest_qpos(robot)[list(robot.idx.arm_qpos)])])
+    jac = K.jacobian_m(g, q)
+    w = jnp.array([1e6, 1.0, 1.0, 1.0, 1.0])
+    pinv = K.weighted_pinv(jac, w)
+    np.testing.assert_allclose(jac @ pinv, np.eye(3), atol=1e-10)
+    # (8) is the minimiser of q'' W q'' among solutions: compare with the closed form of the KKT system
+    xdd, jdqd = jnp.array([0.3, -0.2, 0.1]), jnp.array([0.01, 0.02, -0.03])
+    null_ref = jnp.array([0.0, 0.0, 0.0, 0.0, 5.0])
+    qdd = K.ik_acceleration(jac, jdqd, xdd, null_ref, w)
+    np.testing.assert_allclose(jac @ qdd + jdqd, xdd, atol=1e-10)  # the task is met exactly
+    assert abs(float(qdd[0])) < 1e-4  # the heavily weighted, passive q0 is barely used
+    # the null-space part does not move the control point
+    np.testing.assert_allclose(jac @ (qdd - K.ik_acceleration(jac, jdqd, xdd, 0 * null_ref, w)), 0, atol=1e-10)
+
+
+def test_platform_kinematics_inverse():
+    g = rb.load().geometry
+    rates = K.wheel_rates_for(g, jnp.array(0.4), jnp.array(-0.7))
+    v, phid = K.platform_velocity(g, rates)
+    assert float(v) == pytest.approx(0.4) and float(phid) == pytest.approx(-0.7)
+    assert float(K.nonholonomic_residual(jnp.cos(0.3), jnp.sin(0.3), jnp.array(0.3))) == pytest.approx(0, abs=1e-15)
+
+
+@pytest.mark.parametrize("q1,q5", [(0.0, 0.0), (0.3, -1.0), (-0.5, 2.0), (1.2, 1.5)])
+def test_manipulability_closed_forms(robot, q1, q5):
+    g = robot.geometry
+    l1, l2 = jnp.array(0.45), jnp.array(0.2)
+    q1, q5 = jnp.array(q1), jnp.array(q5)
+    jp = K.config_jacobian(g, l1, l2, q1, q5)
+    v = K.manipulability(g, l1, l2, q1, q5)
+    _, c = K.handled_point_sc(l1, l2, q1, q5)
+    r, w = float(g.wheel_radius), float(g.tread)
+    assert float(v) == pytest.approx(np.sqrt(np.linalg.det(np.asarray(jp @ jp.T))), rel=1e-9)
+    assert float(v) == pytest.approx(r * r / w * abs(float(c)), rel=1e-9)
+    auto = jax.grad(K.manipulability, argnums=4)(g, l1, l2, q1, q5)
+    assert float(auto) == pytest.approx(float(K.manipulability_grad_q5(g, l1, l2, q1, q5)), rel=1e-9, abs=1e-12)
+
+
+def test_manipulability_largest_along_heading_smallest_across(robot):
+    """V over the object's direction q1 - q5 in Sigma_R: largest along the heading, smallest across it."""
+    g = robot.geometry
+    l1, l2 = jnp.array(0.05), jnp.array(0.2)  # the handled point ahead of the shoulder axis
+    direction = jnp.linspace(-np.pi, np.pi, 721)
+    # the object's direction relative to the heading, with the whole arm turned (q1) to it
+    v = jax.vmap(lambda a: K.manipulability(g, l1, l2, a, jnp.array(0.0)))(direction)
+    assert abs(np.sin(float(direction[jnp.argmax(v)]))) < 1e-9  # along the heading (ahead or behind)
+    assert abs(np.cos(float(direction[jnp.argmin(v)]))) < 0.01  # across the heading
+    assert float(v.min()) < 1e-3 * float(v.max())
+
+
+def _hold_arm_rigid(m, d, robot):
+    """Set the arm motors so that q1''..q4'' = 0 (the arm moves as one rigid body with link 0).
+
+    mj_forward's qacc is affine in ctrl for a fixed contact set: two Newton steps with a
+    finite-difference Jacobian solve it to round-off.
+    """
+    i = robot.idx
+    dofs = list(i.arm_qvel[:4])
+    for _ in range(2):
+        mujoco.mj_forward(m, d)
+        base = d.qacc[dofs].copy()
+        jac = np.zeros((4, 4))
+        for k in range(4):
+            d.ctrl[2 + k] += 1.0
+            mujoco.mj_forward(m, d)
+            jac[:, k] = d.qacc[dofs] - base
+            d.ctrl[2 + k] -= 1.0
+        d.ctrl[2:] -= np.linalg.solve(jac, base)
+    mujoco.mj_forward(m, d)
+    assert np.max(np.abs(d.qacc[dofs])) < 1e-8
+
+
+def test_pendulum_body_row_predicts_pitch_acceleration(robot):
+    """Eq. (37) predicts mj_forward's body pitch acceleration for a small tilt at rest.
+
+    The arm is held rigid (its motors solved for zero joint accelerations), so the second
+    pendulum's q_G'' = 0 and the wheels roll freely (zero wheel torque).
+    """
+    m, g = robot.mj_model, robot.geometry
+    i = robot.idx
+    q0_bal = float(rb.pitch_yaw(jnp.asarray(rb.rest_qpos(robot)[3:7]))[0])
+    for tilt in (-0.05, 0.03, 0.05):
+        d = mujoco.MjData(m)
+        d.qpos[:] = rb.rest_qpos(robot, pitch=q0_bal + tilt)
+        lo, hi = d.qpos[2] - 0.01, d.qpos[2]  # sink the wheels until the floor carries the robot
+        for _ in range(40):
+            d.qpos[2] = 0.5 * (lo + hi)
+            _hold_arm_rigid(m, d, robot)
+            lo, hi = (d.qpos[2], hi) if d.qacc[i.root_qvel + 2] > 0 else (lo, d.qpos[2])
+        s = rb.sense(robot, d)
+        q = rb.chain_angles(s)
+        q0dd = d.qacc[i.root_qvel + 4]
+        wheel_abs = d.qacc[list(i.wheel_qvel)] + q0dd  # absolute wheel accelerations
+        l_g, q_g = K.second_pendulum(g, q)
+        p = K.pendulum_model(g, q[0], q_g, l_g, K.manipulator_inertia(g, q))
+        mm, gg = np.asarray(p.mass), np.asarray(p.gravity)
+        pred = -(mm[2, 0] * wheel_abs[0] + mm[2, 1] * wheel_abs[1] + gg[2]) / mm[2, 2]  # eq. (37), q_G'' = 0
+        assert abs(q0dd) > 0.1
+        assert pred == pytest.approx(q0dd, rel=PENDULUM_REL_TOL), tilt
+
+
+def _all_functions(g):
+    """Every kinematics function as q -> array, for the jit/vmap/grad checks."""
+    l2 = jnp.array(0.2)
+    return {
+        "control_point": lambda q: K.control_point(g, q),
+        "end_effector": lambda q: K.end_effector(g, q),
+        "jacobian_m": lambda q: K.jacobian_m(g, q),
+        "jdot_qdot": lambda q: K.jacobian_m_dot_qdot(g, q, q + 0.1),
+        "weighted_pinv": lambda q: K.weighted_pinv(K.jacobian_m(g, q + 0.3), jnp.array([1e6, 1, 1, 1, 1.0])),
+        "manipulator_cog": lambda q: K.manipulator_cog(g, q),
+        "second_pendulum": lambda q: jnp.stack(K.second_pendulum(g, q)),
+        "manipulator_inertia": lambda q: K.manipulator_inertia(g, q),
+        "pendulum_model": lambda q: K.pendulum_model(g, q[0], q[1], 0.3 + q[2] ** 2, 0.1).mass,
+        "balance_pitch": lambda q: K.balance_pitch(g, q[1:], 1.0),
+        "horizontal_arm": lambda q: jnp.stack(K.horizontal_arm(g, q)),
+        "platform_velocity": lambda q: jnp.stack(K.platform_velocity(g, q[:2])),
+        "config_jacobian": lambda q: K.config_jacobian(g, 0.4 + q[2], l2, q[1], q[5]),
+        "manipulability": lambda q: K.manipulability(g, 0.4 + q[2], l2, q[1], q[5]),
+        "manipulability_grad_q5": lambda q: K.manipulability_grad_q5(g, 0.4 + q[2], l2, q[1], q[5]),
+    }
+
+
+@pytest.mark.parametrize("name", list(_all_functions(rb.load().geometry)))
+def test_jit_vmap_and_finite_gradients(robot, name):
+    g = robot.geometry
+    f = _all_functions(g)[name]
+    rest = jnp.concatenate([jnp.array([-0.37]), jnp.asarray(rb.rest_qpos(robot)[list(robot.idx.arm_qpos)])])
+    batch = jnp.stack([rest, jnp.zeros(7), rest + 0.1])
+    out = jax.jit(jax.vmap(f))(batch)
+    np.testing.assert_allclose(out[0], f(rest), rtol=1e-12, atol=1e-12)
+    for q in (rest, jnp.zeros(7)):
+        jac = jax.jacrev(lambda qq: jnp.sum(f(qq)))(q)
+        assert np.all(np.isfinite(np.asarray(jac))), name

@@ -1,0 +1,251 @@
+"""The robot: load the MJCF model once, name -> index maps, and what the controller senses.
+
+The model file `assets/twmm.xml` is the single source of the robot's physical numbers; everything
+else reads them off the loaded model.
+"""
+from __future__ import annotations
+
+import functools
+import pathlib
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from twmm_jax import kinematics
+
+MODEL_PATH = pathlib.Path(__file__).parent / "assets" / "twmm.xml"
+WHEELS = ("wheel_r", "wheel_l")
+ARM = kinematics.ARM_JOINTS  # q1..q6
+ACTUATED_ARM = ("q1", "q2", "q3", "q4")
+ACTUATORS = WHEELS + ACTUATED_ARM  # the order of ctrl
+
+
+class ModelError(ValueError):
+    """The model file is missing or malformed."""
+
+
+class Indices(NamedTuple):
+    """Addresses into qpos / qvel / ctrl and ids of the named parts (static Python ints)."""
+
+    root_qpos: int  # free joint: 3 position, then 4 quaternion
+    root_qvel: int  # free joint: 3 linear (world), then 3 angular (body frame)
+    wheel_qpos: tuple[int, int]
+    wheel_qvel: tuple[int, int]
+    arm_qpos: tuple[int, ...]  # q1..q6
+    arm_qvel: tuple[int, ...]
+    ctrl: dict  # actuator name -> ctrl index
+    base_body: int
+    ee_body: int
+    cp_site: int
+    ee_site: int
+    wheel_geoms: tuple[int, int]
+
+
+class Robot(NamedTuple):
+    """The loaded model: MuJoCo's, MJX's, the kinematic geometry and the index maps."""
+
+    mj_model: mujoco.MjModel
+    mjx_model: mjx.Model
+    geometry: kinematics.Geometry
+    idx: Indices
+
+    @property
+    def dt(self) -> float:
+        """Simulation timestep, s."""
+        return float(self.mj_model.opt.timestep)
+
+
+class Sensors(NamedTuple):
+    """What the real robot measures: encoders and the body's IMU (all in rad, rad/s)."""
+
+    q0: jax.Array  # body pitch (IMU)
+    q0_dot: jax.Array  # body pitch rate (IMU gyro)
+    phi: jax.Array  # heading (yaw) of the platform
+    phi_dot: jax.Array
+    wheel: jax.Array  # (2,) [right, left] wheel angles relative to the body (encoders)
+    wheel_dot: jax.Array  # (2,)
+    q: jax.Array  # (6,) q1..q6 (q5, q6 are the passive encoders)
+    q_dot: jax.Array  # (6,)
+
+
+class Truth(NamedTuple):
+    """Ground-truth quantities the controller may not use: for the human model and metrics."""
+
+    base_pos: jax.Array  # (3,) axle midpoint in Sigma_W
+    base_vel: jax.Array  # (3,)
+    cp_pos: jax.Array  # (3,) control point in Sigma_W
+    ee_pos: jax.Array  # (3,) end-effector (handled point) in Sigma_W
+    ee_vel: jax.Array  # (3,)
+
+
+def load_mj_model(path: str | pathlib.Path = MODEL_PATH) -> mujoco.MjModel:
+    """Load an MJCF file; a missing or malformed file raises a one-line ModelError naming it."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ModelError(f"model file not found: {path}")
+    try:
+        return mujoco.MjModel.from_xml_path(str(path))
+    except Exception as e:  # mujoco raises ValueError with a multi-line message
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ModelError(f"cannot load model file {path}: {first}") from None
+
+
+def _indices(m: mujoco.MjModel) -> Indices:
+    """Build the name -> index maps of a loaded model."""
+
+    def obj(kind, name):
+        i = mujoco.mj_name2id(m, kind, name)
+        if i < 0:
+            raise ModelError(f"model has no {kind.name[6:].lower()} named {name!r}")
+        return int(i)
+
+    J = mujoco.mjtObj.mjOBJ_JOINT
+    jq = lambda n: int(m.jnt_qposadr[obj(J, n)])  # noqa: E731
+    jv = lambda n: int(m.jnt_dofadr[obj(J, n)])  # noqa: E731
+    return Indices(
+        root_qpos=jq("root"),
+        root_qvel=jv("root"),
+        wheel_qpos=tuple(jq(n) for n in WHEELS),
+        wheel_qvel=tuple(jv(n) for n in WHEELS),
+        arm_qpos=tuple(jq(n) for n in ARM),
+        arm_qvel=tuple(jv(n) for n in ARM),
+        ctrl={n: obj(mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in ACTUATORS},
+        base_body=obj(mujoco.mjtObj.mjOBJ_BODY, "link0"),
+        ee_body=obj(mujoco.mjtObj.mjOBJ_BODY, "link5"),
+        cp_site=obj(mujoco.mjtObj.mjOBJ_SITE, "control_point"),
+        ee_site=obj(mujoco.mjtObj.mjOBJ_SITE, "end_effector"),
+        wheel_geoms=tuple(obj(mujoco.mjtObj.mjOBJ_GEOM, n) for n in WHEELS),
+    )
+
+
+def from_mj_model(m: mujoco.MjModel) -> Robot:
+    """Wrap a loaded MjModel (possibly edited) as a Robot."""
+    idx = _indices(m)
+    if tuple(idx.ctrl[n] for n in ACTUATORS) != tuple(range(len(ACTUATORS))):
+        raise ModelError(f"actuators must be declared in the order {ACTUATORS}")
+    return Robot(mj_model=m, mjx_model=mjx.put_model(m), geometry=kinematics.geometry_from_model(m), idx=idx)
+
+
+@functools.lru_cache(maxsize=4)
+def load(path: str | None = None) -> Robot:
+    """Load the robot once per process (cached): MjModel, mjx.Model, geometry and indices."""
+    return from_mj_model(load_mj_model(MODEL_PATH if path is None else path))
+
+
+def _quat_to_mat(q: jax.Array) -> jax.Array:
+    """Rotation matrix of a unit (w, x, y, z) quaternion."""
+    w, x, y, z = q
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def pitch_yaw(quat: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Body pitch q0 and heading phi of the free joint's quaternion (Z-Y-X Euler angles)."""
+    r = _quat_to_mat(quat)
+    q0 = jnp.arctan2(-r[2, 0], jnp.sqrt(r[2, 1] ** 2 + r[2, 2] ** 2))  # cos(q0) > 0: safe sqrt
+    phi = jnp.arctan2(r[1, 0], r[0, 0])
+    return q0, phi
+
+
+def yaw_pitch_quat(phi: jax.Array | float, q0: jax.Array | float) -> np.ndarray:
+    """Quaternion of Rz(phi) Ry(q0), the free joint's orientation for a heading and a pitch."""
+    qz = np.array([np.cos(phi / 2), 0.0, 0.0, np.sin(phi / 2)])
+    qy = np.array([np.cos(q0 / 2), 0.0, np.sin(q0 / 2), 0.0])
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, qz, qy)
+    return out
+
+
+def sense(robot: Robot, d: mjx.Data) -> Sensors:
+    """Read the robot's sensors (encoders, IMU) from MJX (or MuJoCo) data."""
+    i = robot.idx
+    qpos, qvel = jnp.array(d.qpos), jnp.array(d.qvel)  # copies (see mjx_data)
+    quat = qpos[i.root_qpos + 3 : i.root_qpos + 7]
+    q0, phi = pitch_yaw(quat)
+    omega_body = qvel[i.root_qvel + 3 : i.root_qvel + 6]
+    omega_world = _quat_to_mat(quat) @ omega_body
+    return Sensors(
+        q0=q0,
+        q0_dot=omega_body[1],
+        phi=phi,
+        phi_dot=omega_world[2],
+        wheel=qpos[jnp.array(i.wheel_qpos)],
+        wheel_dot=qvel[jnp.array(i.wheel_qvel)],
+        q=qpos[jnp.array(i.arm_qpos)],
+        q_dot=qvel[jnp.array(i.arm_qvel)],
+    )
+
+
+def truth(robot: Robot, d: mjx.Data) -> Truth:
+    """Ground truth for the human model and the metrics: positions and velocities in Sigma_W."""
+    i = robot.idx
+    qvel = jnp.asarray(d.qvel)
+    site_xpos = jnp.asarray(d.site_xpos)
+    ee = site_xpos[i.ee_site]
+    # velocity of the end-effector site from the link5 body's spatial velocity
+    cvel = jnp.asarray(d.cvel)[i.ee_body]  # (rot, lin) about the COM of the link5's tree (link0's subtree)
+    com = jnp.asarray(d.subtree_com)[i.base_body]
+    ee_vel = cvel[3:] + jnp.cross(cvel[:3], ee - com)
+    return Truth(
+        base_pos=jnp.asarray(d.qpos)[i.root_qpos : i.root_qpos + 3],
+        base_vel=qvel[i.root_qvel : i.root_qvel + 3],
+        cp_pos=site_xpos[i.cp_site],
+        ee_pos=ee,
+        ee_vel=ee_vel,
+    )
+
+
+def chain_angles(s: Sensors) -> jax.Array:
+    """The kinematic chain's angles [q0, q1..q6] from the sensors."""
+    return jnp.concatenate([s.q0[None], s.q])
+
+
+def chain_rates(s: Sensors) -> jax.Array:
+    """The chain's rates [q0', q1'..q6']."""
+    return jnp.concatenate([s.q0_dot[None], s.q_dot])
+
+
+def rest_qpos(robot: Robot, *, pitch: float | None = None, phi: float = 0.0, payload_mass: float = 0.0) -> np.ndarray:
+    """qpos of the 'rest' keyframe, balanced, with the 3rd link horizontal, heading phi.
+
+    The body's pitch is the balancing one (or `pitch`), and q4 is set so that
+    theta_3rd = q0 + q2 + q3 + q4 = 0 (eq. 24); the two are solved together by fixed point.
+    payload_mass: a mass (kg) hanging at the end-effector that the balance accounts for.
+    """
+    m = robot.mj_model
+    key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, "rest")
+    qpos = np.array(m.key_qpos[key])
+    i = robot.idx
+    q_arm = np.array(qpos[list(i.arm_qpos)])
+    q0 = 0.0 if pitch is None else pitch
+    for _ in range(50):  # contracts fast: q4 moves the COG little
+        q_arm[3] = -(q0 + q_arm[1] + q_arm[2])
+        if pitch is None:
+            q0 = float(kinematics.balance_pitch(robot.geometry, jnp.asarray(q_arm), payload_mass))
+    q_arm[3] = -(q0 + q_arm[1] + q_arm[2])
+    qpos[list(i.arm_qpos)] = q_arm
+    qpos[i.root_qpos + 3 : i.root_qpos + 7] = yaw_pitch_quat(phi, q0)
+    return qpos
+
+
+def mjx_data(robot: Robot, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:
+    """mjx.Data at (qpos, qvel) after mjx.forward, jit- and vmap-able.
+
+    Going through mjx.forward also settles the integer dtypes of the contact fields, which
+    mjx.put_data and mjx.step otherwise give differently under float64 (a lax.scan carry must not
+    change type).
+    """
+    m = robot.mjx_model
+    d = mjx.make_data(m)
+    qvel = jnp.zeros(m.nv, d.qvel.dtype) if qvel is None else qvel
+    # jnp.array copies: jnp.asarray of a live MjData view can alias its memory on the CPU
+    return mjx.forward(m, d.replace(qpos=jnp.array(qpos, d.qpos.dtype), qvel=jnp.array(qvel, d.qvel.dtype)))
