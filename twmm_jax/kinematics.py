@@ -368,3 +368,36 @@ def manipulability_grad_q5(geom: Geometry, l1, l2, q1, q5) -> jax.Array:
     """dV/dq5 in closed form: (R^2 / W) sign(C) L2 sin(q1 - q5), used by eq. (34)."""
     _, c = handled_point_sc(l1, l2, q1, q5)
     return geom.wheel_radius**2 / geom.tread * jnp.sign(c) * l2 * jnp.sin(q1 - q5)
+
+
+def chain_mass_matrix(geom: Geometry, q: jax.Array) -> jax.Array:
+    """Inertia (9, 9) of links 0..5 over [x_p, phi, q0..q6]: the axle's travel along the heading,
+    the platform's turn about the vertical through the axle, then the chain:
+    sum_i m_i Jv_i^T Jv_i + Jw_i^T I_i Jw_i (the wheels excluded).
+    """
+    rot, _ = joint_frames(geom, q)
+    coms = link_coms(geom, q)
+    jv_q = jax.jacfwd(lambda qq: link_coms(geom, qq))(q)  # (6, 3, 7)
+    ex = jnp.array([1.0, 0.0, 0.0], q.dtype)
+    ez = jnp.array([0.0, 0.0, 1.0], q.dtype)
+    jv_x = jnp.broadcast_to(ex, coms.shape)
+    jv_phi = jnp.cross(ez, coms)
+    jv = jnp.concatenate([jv_x[:, :, None], jv_phi[:, :, None], jv_q], axis=2)  # (6, 3, 9)
+    z = jnp.einsum("iab,ib->ia", rot, geom.joint_axis)  # (7, 3) joint axes in Sigma_R
+    frame = np.array(LINK_FRAME)
+    mask = (np.arange(len(CHAIN_JOINTS))[None, :] <= frame[:, None]).astype(float)  # (6, 7)
+    jw_q = jnp.einsum("ij,ja->iaj", jnp.asarray(mask, q.dtype), z)  # (6, 3, 7)
+    jw_phi = jnp.broadcast_to(ez, coms.shape)[:, :, None]
+    jw = jnp.concatenate([jnp.zeros_like(jw_phi), jw_phi, jw_q], axis=2)  # translation does not turn
+    r = rot[frame]
+    inertia = jnp.einsum("iab,ibc,idc->iad", r, geom.link_inertia, r)  # in Sigma_R
+    return jnp.einsum("i,iaj,iak->jk", geom.link_mass, jv, jv) + jnp.einsum("iaj,iab,ibk->jk", jw, inertia, jw)
+
+
+def gravity_torques(geom: Geometry, q: jax.Array) -> jax.Array:
+    """Generalised gravity forces dU/dq (7,) of links 0..5 over [q0..q6] (Sigma_R's z is up)."""
+
+    def potential(qq):
+        return geom.gravity * jnp.sum(geom.link_mass * link_coms(geom, qq)[:, 2])
+
+    return jax.grad(potential)(q)

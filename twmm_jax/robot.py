@@ -40,6 +40,7 @@ class Indices(NamedTuple):
     ctrl: dict  # actuator name -> ctrl index
     base_body: int
     ee_body: int
+    hand_body: int  # the human's hand at the end-effector (its mass is the human model's)
     cp_site: int
     ee_site: int
     wheel_geoms: tuple[int, int]
@@ -116,6 +117,7 @@ def _indices(m: mujoco.MjModel) -> Indices:
         ctrl={n: obj(mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in ACTUATORS},
         base_body=obj(mujoco.mjtObj.mjOBJ_BODY, "link0"),
         ee_body=obj(mujoco.mjtObj.mjOBJ_BODY, "link5"),
+        hand_body=obj(mujoco.mjtObj.mjOBJ_BODY, "hand"),
         cp_site=obj(mujoco.mjtObj.mjOBJ_SITE, "control_point"),
         ee_site=obj(mujoco.mjtObj.mjOBJ_SITE, "end_effector"),
         wheel_geoms=tuple(obj(mujoco.mjtObj.mjOBJ_GEOM, n) for n in WHEELS),
@@ -234,7 +236,38 @@ def rest_qpos(robot: Robot, *, pitch: float | None = None, phi: float = 0.0, pay
     q_arm[3] = -(q0 + q_arm[1] + q_arm[2])
     qpos[list(i.arm_qpos)] = q_arm
     qpos[i.root_qpos + 3 : i.root_qpos + 7] = yaw_pitch_quat(phi, q0)
+    qpos[i.root_qpos + 2] = _settled_height(robot, qpos, payload_mass)
     return qpos
+
+
+def _settled_height(robot: Robot, qpos: np.ndarray, payload_mass: float) -> float:
+    """Axle height at which the floor's soft contacts carry the robot (no vertical acceleration).
+
+    MuJoCo's contacts are soft: at zero penetration they push nothing, and a robot placed there
+    starts in free fall. Bisection on mj_forward's vertical acceleration, the arm held against
+    gravity and the payload hanging at the end-effector.
+    """
+    m = robot.mj_model
+    i = robot.idx
+    d = mujoco.MjData(m)
+    d.qpos[:] = qpos
+    r = float(robot.geometry.wheel_radius)
+    lo, hi = r - 0.01, r
+    weight = np.array([0.0, 0.0, -payload_mass * float(robot.geometry.gravity)])
+    for _ in range(50):
+        d.qpos[i.root_qpos + 2] = 0.5 * (lo + hi)
+        mujoco.mj_kinematics(m, d)
+        d.xfrc_applied[:] = 0.0
+        d.xfrc_applied[i.ee_body, :3] = weight
+        d.xfrc_applied[i.ee_body, 3:] = np.cross(d.site_xpos[i.ee_site] - d.xipos[i.ee_body], weight)
+        mujoco.mj_forward(m, d)
+        d.ctrl[2:] = d.qfrc_bias[list(i.arm_qvel[:4])]
+        mujoco.mj_forward(m, d)
+        if d.qacc[i.root_qvel + 2] > 0:
+            lo = d.qpos[i.root_qpos + 2]
+        else:
+            hi = d.qpos[i.root_qpos + 2]
+    return float(0.5 * (lo + hi))
 
 
 def mjx_data(robot: Robot, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:

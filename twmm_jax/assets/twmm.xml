@@ -19,7 +19,8 @@
   - arm motors: +-60 N m (shoulder), +-40 N m (elbow), +-20 N m (wrist); wheel motors +-40 N m;
   - timestep 1 ms, Euler; Newton solver with iterations=1 and a fixed short line search, so that
     reverse-mode gradients pass through mjx.step (see DESIGN.md);
-  - only the two wheels touch the floor (explicit contact pairs; all geoms have contype 0).
+  - only the two wheels touch the floor (explicit contact pairs; all geoms have contype 0);
+  - the body "hand" is the human's hand, a point mass at the end-effector set by the human model.
 -->
 <mujoco model="twmm">
   <compiler angle="radian" autolimits="true"/>
@@ -47,7 +48,9 @@
     <!-- link 0: the platform body, l0 = 0.20 m, m0 = 5.2 kg; origin at the axle midpoint, R above the floor -->
     <body name="link0" pos="0 0 0.2">
       <freejoint name="root"/>
-      <geom name="link0" type="box" pos="0 0 0.1" size="0.08 0.12 0.1" mass="5.2"/>
+      <!-- its mass sits high (batteries and electronics near the top): COM 0.15 m above the axle -->
+      <inertial pos="0 0 0.15" mass="5.2" diaginertia="0.0563 0.0284 0.0501"/>
+      <geom name="link0" type="box" pos="0 0 0.1" size="0.08 0.12 0.1" mass="0"/>
 
       <!-- wheels: R = 0.20 m, 4.2 kg each, at +-W/2 with W = 0.40 m; right wheel on -y -->
       <body name="wheel_r" pos="0 -0.2 0">
@@ -86,6 +89,11 @@
                 <joint name="q6" type="hinge" axis="1 0 0" damping="0.05"/>
                 <geom name="link5" class="arm_link" fromto="0 0 0 0.1 0 0" mass="0.5" rgba="0.8 0.6 0.3 1"/>
                 <site name="end_effector" pos="0.1 0 0" size="0.02" rgba="0.2 1 0.2 1"/>
+                <!-- the human's hand on the handled object: a point mass at the end-effector whose
+                     mass the human model sets per scenario (its M of eq. 39); not part of the robot -->
+                <body name="hand" pos="0.1 0 0">
+                  <inertial pos="0 0 0" mass="1e-6" diaginertia="1e-9 1e-9 1e-9"/>
+                </body>
               </body>
             </body>
           </body>
@@ -109,9 +117,10 @@
   </actuator>
 
   <keyframe>
-    <!-- rest posture of the arm relative to the body: link 1 along the body, link 2 bent 107 deg
+    <!-- rest posture of the arm relative to the body: link 1 along the body, link 2 bent 107 deg;
+         the object held 0.15 rad off the arm's line (q5), as a partner a little to one side holds it
          from it; robot.rest_qpos finds the body's balancing pitch and sets q4 so that the 3rd
          link is horizontal (theta_3rd = 0, eq. 24): those two are not written here -->
-    <key name="rest" qpos="0 0 0.2  1 0 0 0  0 0  0 -1.5707963 1.8707963 0 0 0"/>
+    <key name="rest" qpos="0 0 0.2  1 0 0 0  0 0  0 -1.5707963 1.8707963 0 0.15 0"/>
   </keyframe>
 </mujoco>

@@ -1,0 +1,124 @@
+"""Control of the mobile platform (III-B, III-C): the switching function, configuration control by
+the manipulability measure, body stabilisation on the simplified double inverted pendulum, and the
+platform's translational following of the human (a design choice; the paper leaves it open)."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from twmm_jax import kinematics as K
+from twmm_jax.control.params import Params
+
+
+class BaseReference(NamedTuple):
+    """The wheels' acceleration references and what they were made from."""
+
+    wheel_qdd_ref: jax.Array  # (2,) absolute [theta_r'', theta_l''] references, rad/s^2
+    k: jax.Array  # switching function, eq. (35)
+    v_obj: jax.Array  # speed of the handled object, m/s
+    manipulability: jax.Array  # V, eq. (33)
+    dv_dq5: jax.Array  # dV/dq5
+    phi_dd_ref: jax.Array  # eq. (34)
+    q0_cmd: jax.Array  # commanded body pitch, rad
+    a_des: jax.Array  # platform acceleration the following law asks for, m/s^2
+    v_p: jax.Array  # platform translational velocity, eq. (15)
+
+
+def switching(params: Params, v: jax.Array) -> jax.Array:
+    """k = (1 - e^(-alpha (v - v_a))) / (1 + e^(-alpha (v - v_a))) = tanh(alpha (v - v_a) / 2), eq. (35)."""
+    return jnp.tanh(0.5 * params.alpha * (v - params.v_a))
+
+
+def configuration_acceleration(params: Params, k: jax.Array, dv_dq5: jax.Array, phi_dot: jax.Array) -> jax.Array:
+    """phi''_ref = k K_p^phi dV/dq5 - K_v^phi phi', eq. (34).
+
+    Sign: in this model's convention (joint 5 turns about -z) q5 grows with phi while the object
+    is held, so k = +1 climbs V (moving: heading along the object) and k = -1 descends it
+    (stopped: heading across it), as Fig. 13 reports.
+    """
+    return k * params.config_kp * dv_dq5 - params.config_kv * phi_dot
+
+
+def object_speed(geom: K.Geometry, q: jax.Array, q_dot: jax.Array, v_p: jax.Array, phi_dot: jax.Array) -> jax.Array:
+    """Horizontal speed of the handled point, from the encoders and the IMU only.
+
+    Velocity in the (yaw-aligned) robot frame: v_p x + phi' z x p_ee + J_ee q'.
+    """
+    p_ee, v_arm = jax.jvp(lambda qq: K.end_effector(geom, qq), (q,), (q_dot,))
+    vx = v_p - phi_dot * p_ee[1] + v_arm[0]
+    vy = phi_dot * p_ee[0] + v_arm[1]
+    return K._planar_norm(jnp.stack([vx, vy, 0.0 * vx]))
+
+
+def stabilisation_sum(
+    params: Params, pend: K.Pendulum, q0: jax.Array, q0_dot: jax.Array, q0_cmd: jax.Array, qg_dd: jax.Array, g0: jax.Array
+) -> jax.Array:
+    """theta_r'' + theta_l'' of eq. (38); g0 is the body row's generalised force g'_0 (load included)."""
+    m0r, m00, m0g = pend.mass[2, 0], pend.mass[2, 2], pend.mass[2, 3]
+    pd = params.wheel_kp * (q0 - q0_cmd) + params.wheel_kv * (q0_dot - 0.0)
+    return (m00 * pd - m0g * qg_dd - g0) / m0r
+
+
+def reference(
+    geom: K.Geometry,
+    params: Params,
+    q: jax.Array,
+    q_dot: jax.Array,
+    wheel_rates: jax.Array,
+    phi_dot: jax.Array,
+    load: jax.Array,
+    f_hum: jax.Array,
+    arm_qdd: jax.Array,
+) -> BaseReference:
+    """Wheel acceleration references, eqs. (33)-(38).
+
+    Args:
+      geom: robot geometry.
+      params: controller parameters.
+      q, q_dot: (7,) chain angles and rates [q0..q6].
+      wheel_rates: (2,) absolute wheel rates [right, left] (encoder + body pitch rate), rad/s.
+      phi_dot: yaw rate (IMU), rad/s.
+      load: (4,) low-passed load at the control point (RTOB): force in Sigma_R (N), pitch moment (N m).
+      f_hum: (3,) the RTOB's human force at the control point (object's weight taken out), N.
+      arm_qdd: (4,) the arm's q1''..q4'' references.
+    """
+    r, w = geom.wheel_radius, geom.tread
+    v_p, _ = K.platform_velocity(geom, wheel_rates)
+
+    # configuration control, eqs. (33)-(35)
+    v_obj = object_speed(geom, q, q_dot, v_p, phi_dot)
+    k = switching(params, v_obj)
+    l1, l2 = K.horizontal_arm(geom, q)
+    v_man = K.manipulability(geom, l1, l2, q[1], q[5])
+    dv = K.manipulability_grad_q5(geom, l1, l2, q[1], q[5])
+    phi_dd = configuration_acceleration(params, k, dv, phi_dot)
+
+    # body stabilisation, eqs. (36)-(38), on the pendulum evaluated where the robot is
+    l_g, q_g = K.second_pendulum(geom, q)
+    i_g = K.manipulator_inertia(geom, q)
+
+    def body_force(q0):
+        """g'_0 minus the estimated load's generalised force on q0 (the human's and the object's)."""
+        qq = q.at[0].set(q0)
+        lg, qg = K.second_pendulum(geom, qq)
+        q0_load = K.jacobian_m(geom, qq)[:, 0] @ load[:3] + jnp.cos(qq[1]) * load[3]
+        return K.pendulum_model(geom, q0, qg, lg, i_g).gravity[2] - q0_load
+
+    g0, dg0 = jax.value_and_grad(body_force)(q[0])
+    pend = K.pendulum_model(geom, q[0], q_g, l_g, i_g)
+    # following law (not in the paper): an admittance to the human's force along the heading
+    a_des = (f_hum[0] - params.follow_d * v_p) / params.follow_m
+    # the pitch whose steady state (q0'' = q_G'' = 0 in eq. 36) accelerates the platform at a_des:
+    # 2 M'_0r a / R + g'_0(q0_cmd) = 0, one Newton step from the current pitch (dg0 < 0: unstable)
+    q0_cmd = q[0] - (2.0 * pend.mass[2, 0] * a_des / r + g0) / dg0
+    qg_grad = jax.grad(lambda qq: K.second_pendulum(geom, qq)[1])(q)
+    qg_dd = qg_grad[1:5] @ arm_qdd  # q_G'' from the arm's references (velocity terms neglected)
+    total = stabilisation_sum(params, pend, q[0], q_dot[0], q0_cmd, qg_dd, g0)
+    diff = w / r * phi_dd  # theta_r'' - theta_l'' = (W / R) phi'', from eq. (13)
+    wheel_qdd = jnp.stack([0.5 * (total + diff), 0.5 * (total - diff)])
+    return BaseReference(
+        wheel_qdd_ref=wheel_qdd, k=k, v_obj=v_obj, manipulability=v_man, dv_dq5=dv,
+        phi_dd_ref=phi_dd, q0_cmd=q0_cmd, a_des=a_des, v_p=v_p,
+    )

@@ -1,0 +1,186 @@
+"""The whole control system of Fig. 9, as an (init, step) pair of pure functions.
+
+    ctrl = controller.make(robot)
+    state = ctrl.init(params, sensors)
+    torques, state, info = ctrl.step(params, state, sensors)
+
+The controller sees only the robot's sensors (encoders including the passive q5, q6; the body's
+pitch, pitch rate and yaw rate from an IMU), never the true human force.
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from twmm_jax import kinematics as K
+from twmm_jax.control import arm, base, observers
+from twmm_jax.control.params import Params
+from twmm_jax.robot import Robot, Sensors, chain_angles, chain_rates
+
+
+class Plant(NamedTuple):
+    """What the controller knows of the robot: its geometry, period and torque limits."""
+
+    geometry: K.Geometry
+    dt: float  # control period = simulation timestep, s
+    ctrl_low: jax.Array  # (6,) torque limits of [wheel_r, wheel_l, q1..q4], N m
+    ctrl_high: jax.Array
+
+
+class ControllerState(NamedTuple):
+    """Filter states and memory of the controller."""
+
+    dob: jax.Array  # (6,) DOB filter states of [wheel_r, wheel_l, q1..q4]
+    rob: jax.Array  # (4,) RTOB filter states of q1..q4
+    tau: jax.Array  # (6,) torques applied over the last period (after saturation), N m
+    wrench: jax.Array  # (4,) estimated load at the control point: force (Sigma_R, N), pitch moment (N m)
+    wrench0: jax.Array  # (4,) the load held at the start (the object): the human's force is the rest
+    load: jax.Array  # (4,) the wrench low-passed at load_bandwidth, for the body's balance
+    x_rest: jax.Array  # (3,) rest point of the control point, Sigma_R, m
+
+
+class Info(NamedTuple):
+    """What one control step computed, for costs and figures."""
+
+    k: jax.Array  # switching function (35)
+    manipulability: jax.Array  # V (33)
+    dv_dq5: jax.Array
+    f_hat: jax.Array  # (3,) RTOB's estimate of the human force at the control point, Sigma_R (object less)
+    q0: jax.Array  # body pitch, rad
+    q0_cmd: jax.Array
+    phi: jax.Array  # heading, rad
+    v_obj: jax.Array  # speed of the handled object, m/s
+    v_p: jax.Array  # platform speed, m/s
+    theta_3rd: jax.Array  # posture of the 3rd link, rad
+    x_err: jax.Array  # (3,) control point displacement from its rest point, m
+    tau_ref: jax.Array  # (6,) torques before saturation
+
+
+class Controller(NamedTuple):
+    """A pure (init, step) pair, jit- and vmap-able over Params, states and sensors."""
+
+    init: Callable[..., ControllerState]  # (params, sensors, load=None)
+    step: Callable[[Params, ControllerState, Sensors], tuple[jax.Array, ControllerState, Info]]
+    plant: Plant
+
+
+def plant_from_robot(robot: Robot) -> Plant:
+    """The controller's knowledge of the robot, read off the model."""
+    rng = np.asarray(robot.mj_model.actuator_ctrlrange)
+    return Plant(geometry=robot.geometry, dt=robot.dt, ctrl_low=jnp.asarray(rng[:, 0]), ctrl_high=jnp.asarray(rng[:, 1]))
+
+
+def _rates(s: Sensors) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Chain angles, chain rates and absolute wheel rates from the sensors."""
+    return chain_angles(s), chain_rates(s), s.wheel_dot + s.q0_dot
+
+
+def nominal_inertia(geom: K.Geometry, q: jax.Array) -> jax.Array:
+    """J_n of the six actuated joints: the pendulum's wheel inertia, the arm's diagonal inertia.
+
+    The wheels' share is M'_rr of eq. (20): one wheel's acceleration moves the whole robot.
+    """
+    l_g, q_g = K.second_pendulum(geom, q)
+    pend = K.pendulum_model(geom, q[0], q_g, l_g, K.manipulator_inertia(geom, q))
+    arm_diag = jnp.diagonal(K.chain_mass_matrix(geom, q))[3:7]
+    return jnp.concatenate([jnp.stack([pend.mass[0, 0], pend.mass[1, 1]]), arm_diag])
+
+
+def wrench_jacobian(geom: K.Geometry, q: jax.Array) -> jax.Array:
+    """(4, 4): q1'..q4' -> [control point velocity (Sigma_R), pitch rate of the 3rd link]."""
+    pitch_row = jnp.array([0.0, 1.0, 1.0, 1.0], q.dtype)  # q1 turns about z, normal to the pitch axis
+    return jnp.concatenate([K.jacobian_m(geom, q)[:, 1:5], pitch_row[None]])
+
+
+def _generalised_rates(geom: K.Geometry, s: Sensors) -> jax.Array:
+    """[v_p, phi', q0'..q6']: the rates of chain_mass_matrix's coordinates, from the sensors."""
+    v_p = K.platform_velocity(geom, s.wheel_dot + s.q0_dot)[0]
+    return jnp.concatenate([jnp.stack([v_p, s.phi_dot]), chain_rates(s)])
+
+
+def _arm_momentum(geom: K.Geometry, q: jax.Array, v: jax.Array) -> jax.Array:
+    """q1..q4 rows of the inertia over [x_p, phi, q0..q6] times the rates: the RTOB's inertial model."""
+    return K.chain_mass_matrix(geom, q)[3:7] @ v
+
+
+def _arm_model_torque(geom: K.Geometry, q: jax.Array, v: jax.Array) -> jax.Array:
+    """What the RTOB's model explains at q1..q4 besides dp/dt: gravity less dT/dq (Lagrange).
+
+    The dT/dq term carries the centrifugal forces of the platform's turn and of the arm's own
+    motion, which the observer would otherwise report as the human's force.
+    """
+    kinetic = lambda qq: 0.5 * v @ K.chain_mass_matrix(geom, qq) @ v  # noqa: E731
+    return K.gravity_torques(geom, q)[1:5] - jax.grad(kinetic)(q)[1:5]
+
+
+def _init(plant: Plant, params: Params, s: Sensors, load: jax.Array | None = None) -> ControllerState:
+    """Observers converged on a robot standing still and holding `load`; rest point where the arm is.
+
+    load: (3,) force on the handled point in Sigma_R that the robot already holds at the start
+    (the object's weight), N; default none.
+    """
+    geom = plant.geometry
+    q, qd, wheel = _rates(s)
+    load = jnp.zeros(3, q.dtype) if load is None else load
+    jn = nominal_inertia(geom, q)
+    j_ee = jax.jacfwd(lambda qq: K.end_effector(geom, qq))(q)[:, 1:5]
+    tau_reac = -j_ee.T @ load  # static: tau - tau_gravity = -J_ee^T F
+    tau0 = jnp.concatenate([jnp.zeros(2, q.dtype), K.gravity_torques(geom, q)[1:5] + tau_reac])
+    rates = jnp.concatenate([wheel, qd[1:5]])
+    dob = tau0 + params.g_dob * jn * rates  # so that tau_dis_hat starts at tau0
+    rob = tau_reac + params.g_rob * _arm_momentum(geom, q, _generalised_rates(geom, s))  # estimate = tau_reac
+    wrench = observers.wrench_from_torques(wrench_jacobian(geom, q), tau_reac)
+    return ControllerState(
+        dob=dob, rob=rob, tau=tau0, wrench=wrench, wrench0=wrench, load=wrench, x_rest=K.control_point(geom, q)
+    )
+
+
+def _step(plant: Plant, params: Params, state: ControllerState, s: Sensors):
+    """One control period of Fig. 9: observers, arm, base, DOB torques."""
+    geom = plant.geometry
+    q, qd, wheel = _rates(s)
+    jn = nominal_inertia(geom, q)
+    rates = jnp.concatenate([wheel, qd[1:5]])
+
+    # reaction torque observer -> human force at the control point
+    v = _generalised_rates(geom, s)
+    rob, tau_reac = observers.rtob_update(
+        state.rob, state.tau[2:], _arm_momentum(geom, q, v), _arm_model_torque(geom, q, v), params.g_rob, plant.dt
+    )
+    wrench = observers.wrench_from_torques(wrench_jacobian(geom, q), tau_reac)
+    f_hat = wrench[:3] - state.wrench0[:3]  # the human's force: the load less the object's weight
+    load = observers.lowpass(state.load, wrench, params.load_bandwidth, plant.dt)
+
+    arm_ref = arm.reference(geom, params, q, qd, f_hat, state.x_rest)
+    base_ref = base.reference(geom, params, q, qd, wheel, s.phi_dot, load, f_hat, arm_ref.qdd_ref)
+
+    # disturbance observer -> torques
+    dob, tau_dis = observers.dob_update(state.dob, state.tau, rates, jn, params.g_dob, plant.dt)
+    qdd_ref = jnp.concatenate([base_ref.wheel_qdd_ref, arm_ref.qdd_ref])
+    tau_ref = observers.dob_torque(qdd_ref, jn, tau_dis)
+    tau = jnp.clip(tau_ref, plant.ctrl_low, plant.ctrl_high)
+
+    new_state = state._replace(dob=dob, rob=rob, tau=tau, wrench=wrench, load=load)
+    info = Info(
+        k=base_ref.k, manipulability=base_ref.manipulability, dv_dq5=base_ref.dv_dq5, f_hat=f_hat,
+        q0=s.q0, q0_cmd=base_ref.q0_cmd, phi=s.phi, v_obj=base_ref.v_obj, v_p=base_ref.v_p,
+        theta_3rd=arm_ref.theta_3rd, x_err=arm_ref.x - state.x_rest, tau_ref=tau_ref,
+    )
+    return tau, new_state, info
+
+
+def make_from_plant(plant: Plant) -> Controller:
+    """The controller for a given plant."""
+    return Controller(
+        init=lambda params, s, load=None: _init(plant, params, s, load),
+        step=lambda params, state, s: _step(plant, params, state, s),
+        plant=plant,
+    )
+
+
+def make(robot: Robot) -> Controller:
+    """The controller of Fig. 9 for a loaded robot."""
+    return make_from_plant(plant_from_robot(robot))

@@ -1,0 +1,180 @@
+"""The human partner: desired trajectories of the handled object and the human impedance, eq. (39).
+
+A scenario is data: knots of the object's desired velocity in Sigma_W (piecewise linear in time,
+so the desired position is its exact integral), the human's impedance per axis, and the object's
+weight. The human applies F_hum = M (x_d'' - x'') + D (x_d' - x') + K (x_d - x) at the handled
+point (the end-effector), plus the object's weight.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Tsuji et al. (1995) human arm impedance, per axis of Sigma_W (x, y): M kg, D N s/m, K N/m.
+TSUJI_M = (1.18, 1.08)
+TSUJI_D = (29.09, 6.45)
+TSUJI_K = (474.26, 58.52)
+OBJECT_WEIGHT = 9.8  # N, downward at the end-effector (Section IV)
+
+
+class Scenario(NamedTuple):
+    """One cooperative-transport task (a pytree of arrays; vmappable)."""
+
+    t_knots: jax.Array  # (n,) strictly increasing knot times, s (t_knots[0] = 0)
+    v_knots: jax.Array  # (n, 2) desired object velocity in Sigma_W at the knots, m/s
+    human_m: jax.Array  # (2,) human impedance M per axis, kg
+    human_d: jax.Array  # (2,) D, N s/m
+    human_k: jax.Array  # (2,) K, N/m
+    object_weight: jax.Array  # N
+
+
+def _arr(x) -> jax.Array:
+    return jnp.asarray(x, jnp.result_type(float))
+
+
+def make_scenario(
+    t_knots, v_knots, *, human_m=TSUJI_M, human_d=TSUJI_D, human_k=TSUJI_K, object_weight=OBJECT_WEIGHT,
+    duration: float | None = None,
+) -> Scenario:
+    """A validated Scenario; a one-line ValueError names what is wrong."""
+    t = np.asarray(t_knots, float)
+    v = np.asarray(v_knots, float)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"scenario t_knots must be a list of at least 2 times, got {t_knots!r}")
+    if t[0] != 0.0:
+        raise ValueError(f"scenario t_knots must start at 0, got {t[0]:g}")
+    if np.any(np.diff(t) <= 0):
+        i = int(np.argmax(np.diff(t) <= 0))
+        raise ValueError(f"scenario t_knots are not increasing at index {i + 1}: {t[i]:g} then {t[i + 1]:g}")
+    if v.shape != (t.size, 2):
+        raise ValueError(f"scenario v_knots must have shape ({t.size}, 2), got {v.shape}")
+    for name, val in (("human_m", human_m), ("human_d", human_d), ("human_k", human_k)):
+        a = np.asarray(val, float)
+        if a.shape != (2,) or not np.all(np.isfinite(a)) or np.any(a < 0):
+            raise ValueError(f"scenario {name} must be 2 finite non-negative values, got {val!r}")
+    if not np.isfinite(object_weight) or object_weight < 0:
+        raise ValueError(f"scenario object_weight must be finite and >= 0, got {object_weight!r}")
+    return Scenario(_arr(t), _arr(v), _arr(human_m), _arr(human_d), _arr(human_k), _arr(object_weight))
+
+
+def duration(sc: Scenario) -> float:
+    """The scenario's length, s: its last knot (the largest over a batch). Not jit-able."""
+    return float(np.max(np.asarray(sc.t_knots)[..., -1]))
+
+
+def transport(
+    distance: float = 1.0, speed: float = 0.3, *, t_rest: float = 1.0, t_ramp: float = 1.0, t_hold: float = 4.0,
+    heading: float = 0.0, **human,
+) -> Scenario:
+    """The paper's task: at rest, speed up past v_a to `speed`, travel `distance` along a line, stop, hold.
+
+    The velocity is trapezoidal (ramps of t_ramp); the hold lets the platform reconfigure.
+    heading: direction of travel in Sigma_W (0 = along W X, as in the paper), rad.
+    """
+    if speed <= 0 or distance <= 0:
+        raise ValueError(f"transport needs distance > 0 and speed > 0, got {distance:g}, {speed:g}")
+    t_cruise = distance / speed - t_ramp  # trapezoid: distance = speed (t_cruise + t_ramp)
+    if t_cruise < 0:
+        raise ValueError(f"transport: distance {distance:g} m is too short for speed {speed:g} m/s and ramp {t_ramp:g} s")
+    u = np.array([np.cos(heading), np.sin(heading)])
+    t = np.cumsum([0.0, t_rest, t_ramp, t_cruise, t_ramp, t_hold])
+    s = np.array([0, 0, speed, speed, 0, 0])
+    return make_scenario(t, s[:, None] * u[None, :], **human)
+
+
+def _segments(*pieces) -> tuple[np.ndarray, np.ndarray]:
+    """Knots from (duration, velocity) pieces, each ramping linearly to its velocity."""
+    t, v = [0.0], [np.zeros(2)]
+    for dur, vel in pieces:
+        t.append(t[-1] + dur)
+        v.append(np.asarray(vel, float))
+    return np.array(t), np.array(v)
+
+
+def _stop_and_go() -> Scenario:
+    t, v = _segments((1.0, (0, 0)), (1.0, (0.3, 0)), (1.5, (0.3, 0)), (1.0, (0, 0)), (2.0, (0, 0)),
+                     (1.0, (0.3, 0)), (1.5, (0.3, 0)), (1.0, (0, 0)), (3.0, (0, 0)))
+    return make_scenario(t, v)
+
+
+def _turn() -> Scenario:
+    t, v = _segments((1.0, (0, 0)), (1.0, (0.25, 0)), (1.5, (0.25, 0)), (1.5, (0, 0.25)), (1.5, (0, 0.25)),
+                     (1.0, (0, 0)), (3.0, (0, 0)))
+    return make_scenario(t, v)
+
+
+SCENARIOS = {
+    "paper": lambda: transport(),
+    "stop_and_go": _stop_and_go,
+    "turn": _turn,
+    "slow": lambda: transport(distance=0.8, speed=0.15, t_ramp=1.5),
+    "fast": lambda: transport(distance=1.5, speed=0.5, t_ramp=1.0),
+}
+
+
+def scenario(name: str) -> Scenario:
+    """A named scenario; an unknown name is a one-line error listing the known ones."""
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}")
+    return SCENARIOS[name]()
+
+
+def desired(sc: Scenario, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Desired displacement, velocity and acceleration of the object at time t (from its start).
+
+    Exact for piecewise-linear velocity: the position is the integral, the acceleration the slope.
+    """
+    tk, vk = sc.t_knots, sc.v_knots
+    t = jnp.clip(t, tk[0], tk[-1])
+    i = jnp.clip(jnp.searchsorted(tk, t, side="right") - 1, 0, tk.shape[0] - 2)
+    dt_seg = tk[1:] - tk[:-1]
+    slope = (vk[1:] - vk[:-1]) / dt_seg[:, None]
+    seg_dist = 0.5 * (vk[1:] + vk[:-1]) * dt_seg[:, None]
+    start = jnp.concatenate([jnp.zeros((1, 2), vk.dtype), jnp.cumsum(seg_dist, 0)])[:-1]
+    tau = t - tk[i]
+    vel = vk[i] + slope[i] * tau
+    pos = start[i] + vk[i] * tau + 0.5 * slope[i] * tau**2
+    return pos, vel, slope[i]
+
+
+def hand_mass(sc: Scenario) -> jax.Array:
+    """Mass of the simulated hand body: the human's M along W X (the y-axis's excess is a force)."""
+    return sc.human_m[0]
+
+
+def human_force(
+    sc: Scenario, t: jax.Array, origin: jax.Array, x: jax.Array, x_dot: jax.Array, x_ddot: jax.Array, gravity: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """The human's force on the handled object, eq. (39), and the force to apply to the hand body.
+
+    The human's inertia M is simulated as the hand, a body of mass m_h = hand_mass(sc) on the
+    handled point: an acceleration fed back one step late with M larger than the light wrist's
+    effective mass diverges. So the hand body is pushed by M x_d'' + (m_h - M) x'' + D (x_d' - x')
+    + K (x_d - x) + m_h g z (the human holds up their own hand), and the object then feels
+    eq. (39) exactly up to the one-step-late (m_h - M) x'' term (0 along W X).
+
+    Args:
+      sc: the scenario.
+      t: time, s.
+      origin: (2,) the handled point's start, where the desired trajectory begins.
+      x, x_dot, x_ddot: (2,) the handled point's horizontal position, velocity and acceleration.
+      gravity: magnitude of gravity, m/s^2.
+
+    Returns:
+      (f_hum, f_applied), each (3,) in Sigma_W: eq. (39) on the object, and the force on the hand.
+    """
+    pos, vel, acc = desired(sc, t)
+    spring = sc.human_d * (vel - x_dot) + sc.human_k * (origin + pos - x)
+    f_hum = sc.human_m * (acc - x_ddot) + spring
+    m_h = hand_mass(sc)
+    f_hand = sc.human_m * acc + (m_h - sc.human_m) * x_ddot + spring
+    zero = jnp.zeros(1, f_hum.dtype)
+    return jnp.concatenate([f_hum, zero]), jnp.concatenate([f_hand, (m_h * gravity)[None]])
+
+
+def weight_force(sc: Scenario) -> jax.Array:
+    """The object's weight at the end-effector, (3,) in Sigma_W."""
+    return jnp.stack([0.0 * sc.object_weight, 0.0 * sc.object_weight, -sc.object_weight])
