@@ -194,6 +194,6 @@ def test_rest_qpos_balances_and_levels_link3(robot):
     d.qpos[:] = rb.rest_qpos(robot, payload_mass=0.0)
     mujoco.mj_forward(m, d)
     # the COM of the robot above its wheels' axle: no gravity torque to tip it
-    assert abs(d.subtree_com[robot.idx.base_body][0] - d.qpos[0]) < 1e-9
+    assert abs(d.subtree_com[robot.idx.base_body][0] - d.qpos[0]) < 1e-6  # the hand body weighs 1e-6 kg
     s = rb.sense(robot, d)
     assert float(s.q0 + s.q[1] + s.q[2] + s.q[3]) == pytest.approx(0.0, abs=1e-9)
