@@ -20,6 +20,7 @@ def _parse(argv):
                     help="'paper': Table IV with K_p^phi = 3e3, the smallest change that works here; "
                          "'table-iv': Table IV exactly")
     ap.add_argument("--decimation", type=int, default=10, help="keep one sample every N steps (default 10)")
+    ap.add_argument("--horizon", type=float, default=None, help="simulate only the first SECONDS (default: all)")
     ap.add_argument("--precision", default="float32", choices=("float32", "float64"))
     return ap.parse_args(argv)
 
@@ -57,6 +58,14 @@ def main(argv=None) -> int:
     robot = rb.load()
     gains = P.PAPER if args.gains == "paper" else P.TABLE_IV
     n = sim.n_steps_for(robot, sc)
+    if args.horizon is not None:
+        if args.horizon <= 0:
+            print(f"error: --horizon must be > 0, got {args.horizon:g}", file=sys.stderr)
+            return 2
+        n = min(n, int(round(args.horizon / robot.dt)))
+    if args.decimation <= 0 or n < args.decimation:
+        print(f"error: --decimation must be in 1..{n}, got {args.decimation}", file=sys.stderr)
+        return 2
     n -= n % args.decimation
     print(f"scenario {args.scenario}: {n} steps of {robot.dt * 1e3:g} ms on {jax.devices()[0].platform}; gains: {args.gains}")
     rollout = jax.jit(sim.make_rollout(robot, n, args.decimation))

@@ -1,0 +1,98 @@
+"""control/: every part and the whole controller under jit and vmap, with finite gradients with
+respect to every Params field at the defaults, at rest and at object speed exactly v_a."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from twmm_jax import kinematics as K
+from twmm_jax import robot as rb
+from twmm_jax.control import arm, base
+from twmm_jax.control import controller as C
+from twmm_jax.control import params as P
+
+
+def _sensors(robot, object_speed):
+    """Sensors of the robot at rest, its platform rolling so that the object moves at object_speed."""
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = rb.rest_qpos(robot, payload_mass=1.0)
+    mujoco.mj_forward(m, d)
+    s = rb.sense(robot, d)
+    w = object_speed / float(robot.geometry.wheel_radius)  # v_p = R theta' (eq. 15), arm still
+    return s._replace(wheel_dot=jnp.array([w, w]) - s.q0_dot)
+
+
+@pytest.fixture(scope="session")
+def controller(robot):
+    return C.make(robot)
+
+
+def _parts(robot, controller):
+    """Each controller part as f(params, sensors) -> array."""
+    g = robot.geometry
+
+    def state_of(params, s):
+        return controller.init(params, s, jnp.array([0.0, 0.0, -9.8]))
+
+    def arm_part(params, s):
+        q, qd = rb.chain_angles(s), rb.chain_rates(s)
+        st = state_of(params, s)
+        return arm.reference(g, params, q, qd, jnp.array([1.0, -0.5, 0.2]), st.x_rest - 0.01).qdd_ref
+
+    def base_part(params, s):
+        q, qd = rb.chain_angles(s), rb.chain_rates(s)
+        st = state_of(params, s)
+        r = base.reference(g, params, q, qd, s.wheel_dot + s.q0_dot, s.phi_dot, st.load, jnp.array([1.0, 0.3, 0.0]),
+                           jnp.zeros(4))
+        return jnp.concatenate([r.wheel_qdd_ref, jnp.stack([r.k, r.phi_dd_ref, r.q0_cmd])])
+
+    def switching(params, s):
+        v = base.object_speed(g, rb.chain_angles(s), rb.chain_rates(s), K.platform_velocity(g, s.wheel_dot + s.q0_dot)[0], s.phi_dot)
+        return base.switching(params, v)[None]
+
+    def whole(params, s):
+        st = state_of(params, s)
+        u, st, info = controller.step(params, st, s)
+        u2, _, _ = controller.step(params, st, s)  # a second step: the observers' states matter
+        return jnp.concatenate([u, u2, info.f_hat])
+
+    return {"arm": arm_part, "base": base_part, "switching": switching, "controller": whole}
+
+
+PARTS = ["arm", "base", "switching", "controller"]
+
+
+@pytest.mark.parametrize("part", PARTS)
+@pytest.mark.parametrize("speed", ["rest", "v_a"])
+def test_part_jits_vmaps_and_has_finite_gradients(robot, controller, part, speed):
+    f = _parts(robot, controller)[part]
+    s = _sensors(robot, 0.0 if speed == "rest" else P.PAPER.v_a)
+    params = P.as_arrays(P.PAPER)
+    out = jax.jit(f)(params, s)
+    assert np.all(np.isfinite(np.asarray(out)))
+    batch = P.stack([P.PAPER, P.PAPER._replace(wheel_kp=500.0, alpha=100.0)])
+    outs = jax.jit(jax.vmap(f, in_axes=(0, None)))(batch, s)
+    np.testing.assert_allclose(outs[0], out, rtol=1e-9, atol=1e-9)
+    grads = jax.grad(lambda p: jnp.sum(jnp.tanh(f(p, s) / 100.0)))(params)
+    for name in P.FIELDS:
+        assert np.isfinite(float(getattr(grads, name))), f"{part}: d/d{name} is not finite"
+
+
+def test_switching_function_is_eq_35():
+    params = P.PAPER
+    for v in (0.0, 0.03, 0.06, 0.1, 0.5):
+        e = np.exp(-params.alpha * (v - params.v_a))
+        assert float(base.switching(params, jnp.asarray(v))) == pytest.approx((1 - e) / (1 + e), abs=1e-12)
+
+
+def test_controller_at_rest_holds_the_robot(robot, controller):
+    """Standing still with the object: torques equal the static holding torques, no command to move."""
+    s = _sensors(robot, 0.0)
+    params = P.as_arrays(P.PAPER)
+    st = controller.init(params, s, jnp.array([0.0, 0.0, -9.8]))
+    u, _, info = controller.step(params, st, s)
+    np.testing.assert_allclose(np.asarray(u[2:]), np.asarray(st.tau[2:]), atol=1e-6)
+    assert abs(float(info.q0_cmd - info.q0)) < 1e-3
+    np.testing.assert_allclose(np.asarray(info.f_hat), 0.0, atol=1e-9)
