@@ -76,7 +76,7 @@ def n_steps_for(robot: rb.Robot, sc: human.Scenario) -> int:
 
 def make_rollout(
     robot: rb.Robot, n_steps: int, decimation: int = 10, *, fall_pitch: float = FALL_PITCH,
-    controller: ctl.Controller | None = None,
+    controller: ctl.Controller | None = None, checkpoint: bool = False, truncate_every: int | None = None,
 ) -> Callable[[Params, human.Scenario], Trace]:
     """A pure rollout(params, scenario) -> Trace of n_steps simulation steps.
 
@@ -86,9 +86,15 @@ def make_rollout(
       decimation: keep one row of the trace every this many steps.
       fall_pitch: |q0| beyond which the robot has fallen, rad.
       controller: the controller (default: the paper's, controller.make(robot)).
+      checkpoint: rematerialise each `decimation`-step segment in reverse mode (jax.checkpoint), so
+        that memory grows with the number of segments, not with every step.
+      truncate_every: if set, stop gradients through the state every this many segments
+        (truncated backpropagation for long horizons).
     """
     if n_steps <= 0 or decimation <= 0 or n_steps % decimation:
         raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
+    if truncate_every is not None and truncate_every <= 0:
+        raise ValueError(f"truncate_every must be a positive number of segments, got {truncate_every}")
     controller = controller or ctl.make(robot)
     model = robot.mjx_model
     dt = robot.dt
@@ -135,11 +141,20 @@ def make_rollout(
             )
             return _Carry(d_next, cstate, obj_vel, obj_acc, fallen), row
 
-        def chunk(c: _Carry, _):
+        def segment(c: _Carry):
             c, rows = jax.lax.scan(one_step, c, None, length=decimation)
             return c, jax.tree.map(lambda r: r[-1], rows)
 
-        _, trace = jax.lax.scan(chunk, carry, None, length=n_steps // decimation)
+        if checkpoint:
+            segment = jax.checkpoint(segment)
+
+        def chunk(c: _Carry, index):
+            if truncate_every is not None:
+                cut = (index % truncate_every == 0) & (index > 0)
+                c = jax.tree.map(lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), c)
+            return segment(c)
+
+        _, trace = jax.lax.scan(chunk, carry, jnp.arange(n_steps // decimation))
         return trace
 
     return rollout

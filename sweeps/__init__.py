@@ -1,0 +1,1 @@
+"""The sweep command: python -m sweeps (not built yet: issue 6)."""

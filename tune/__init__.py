@@ -1,0 +1,1 @@
+"""The tuner: python -m tune.optimize (not built yet: issue 5)."""
