@@ -37,6 +37,7 @@ class LossWeights(NamedTuple):
     pitch_scale: float = 0.5  # rad
     fall_margin: float = 0.8 * FALL_PITCH  # rad: the pitch penalty starts here
     fall_softness: float = 0.05  # rad
+    v_softness: float = 0.002  # m: resolution of the smooth maximum of V (the moving value)
 
 
 def metrics(trace: Trace, dt: float) -> Metrics:
@@ -66,8 +67,7 @@ def loss_terms(trace: Trace, weights: LossWeights = LossWeights()) -> dict[str, 
     f = trace.f_hum[:, :2]
     burden = _safe_sqrt(jnp.mean(jnp.sum(f * f, axis=1))) / weights.force_scale
     stability = _safe_sqrt(jnp.mean(trace.q0**2)) / weights.pitch_scale
-    sharpness = jax.lax.stop_gradient(50.0 / jnp.maximum(jnp.mean(trace.manipulability), 1e-9))
-    v_ref = _smooth_max(trace.manipulability, sharpness)
+    v_ref = _smooth_max(trace.manipulability, 1.0 / weights.v_softness)
     configuration = trace.manipulability[-1] / v_ref
     excess = jax.nn.softplus((jnp.abs(trace.q0) - weights.fall_margin) / weights.fall_softness)
     fall = jnp.mean(excess) + trace.fallen[-1].astype(trace.q0.dtype)  # the flag: a constant penalty
