@@ -9,6 +9,14 @@ from twmm_jax import batch as B
 from twmm_jax import grad as G
 from twmm_jax import human
 from twmm_jax.control import params as P
+from twmm_jax.precision import no_cache_writes
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_cache_writes():
+    """Gradient programs are compiled without a cache write (see precision.no_cache_writes)."""
+    with no_cache_writes():
+        yield
 
 N_STEPS = 400
 METRIC_TOL = 1e-9  # float64: the same arithmetic, batched or not

@@ -8,6 +8,14 @@ import pytest
 from twmm_jax import grad as G
 from twmm_jax import human
 from twmm_jax.control import params as P
+from twmm_jax.precision import no_cache_writes
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_cache_writes():
+    """Gradient programs are compiled without a cache write (see precision.no_cache_writes)."""
+    with no_cache_writes():
+        yield
 
 N_STEPS = 400  # 0.4 s: the human starts pulling at 0.05 s, so every gain already matters
 REL_TOL = 0.05  # the acceptance: 5% relative ...

@@ -1,6 +1,7 @@
 """The one place where JAX's precision and compilation cache are set."""
 from __future__ import annotations
 
+import contextlib
 import os
 import pathlib
 
@@ -24,3 +25,21 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.P
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return cache
+
+
+@contextlib.contextmanager
+def no_cache_writes():
+    """Compile without writing to the persistent cache inside this block (reads still happen).
+
+    On the CPU, jax 0.10.2's XLA aborts the whole process (no Python exception) while serialising
+    some executables of gradients through mjx.step into the cache (seen twice here, for a vmapped
+    reverse-mode gradient and for the forward-mode one); compiling them without a cache write
+    works. JAX reads the minimum compile time at every write, so raising it skips the write.
+    """
+    key = "jax_persistent_cache_min_compile_time_secs"
+    old = getattr(jax.config, key)
+    jax.config.update(key, float("inf"))
+    try:
+        yield
+    finally:
+        jax.config.update(key, old)
