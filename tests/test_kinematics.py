@@ -12,7 +12,6 @@ N_CONFIGS = 50
 POS_TOL = 1e-6  # m, float64
 JAC_TOL = 1e-6
 PENDULUM_REL_TOL = 0.10  # eq. (37) vs mj_forward's pitch acceleration
-FD_EPS = 1e-6
 
 
 def _random_state(robot, rng):
@@ -70,7 +69,6 @@ def test_jdot_qdot_matches_finite_difference(robot):
 
 def test_weighted_pinv_and_ik(robot):
     g = robot.geometry
-    q = jnp.asarray(rb.rest_qpos(robot)[[0]])  # placeholder shape
     q = jnp.concatenate([jnp.array([-0.3]), jnp.asarray(rb.rest_qpos(robot)[list(robot.idx.arm_qpos)])])
     jac = K.jacobian_m(g, q)
     w = jnp.array([1e6, 1.0, 1.0, 1.0, 1.0])
