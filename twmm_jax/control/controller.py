@@ -36,8 +36,8 @@ class ControllerState(NamedTuple):
     dob: jax.Array  # (6,) DOB filter states of [wheel_r, wheel_l, q1..q4]
     rob: jax.Array  # (4,) RTOB filter states of q1..q4
     tau: jax.Array  # (6,) torques applied over the last period (after saturation), N m
-    wrench: jax.Array  # (4,) estimated load at the control point: force (Sigma_R, N), pitch moment (N m)
-    wrench0: jax.Array  # (4,) the load held at the start (the object): the human's force is the rest
+    wrench0: jax.Array  # (4,) load at the control point held at the start (the object): force (Sigma_R,
+    # N) and pitch moment (N m); the human's force is the RTOB's estimate less this
     load: jax.Array  # (4,) the wrench low-passed at load_bandwidth, for the body's balance
     x_rest: jax.Array  # (3,) rest point of the control point, Sigma_R, m
 
@@ -134,7 +134,7 @@ def _init(plant: Plant, params: Params, s: Sensors, load: jax.Array | None = Non
     rob = tau_reac + params.g_rob * _arm_momentum(geom, q, _generalised_rates(geom, s))  # estimate = tau_reac
     wrench = observers.wrench_from_torques(wrench_jacobian(geom, q), tau_reac)
     return ControllerState(
-        dob=dob, rob=rob, tau=tau0, wrench=wrench, wrench0=wrench, load=wrench, x_rest=K.control_point(geom, q)
+        dob=dob, rob=rob, tau=tau0, wrench0=wrench, load=wrench, x_rest=K.control_point(geom, q)
     )
 
 
@@ -163,7 +163,7 @@ def _step(plant: Plant, params: Params, state: ControllerState, s: Sensors):
     tau_ref = observers.dob_torque(qdd_ref, jn, tau_dis)
     tau = jnp.clip(tau_ref, plant.ctrl_low, plant.ctrl_high)
 
-    new_state = state._replace(dob=dob, rob=rob, tau=tau, wrench=wrench, load=load)
+    new_state = state._replace(dob=dob, rob=rob, tau=tau, load=load)
     info = Info(
         k=base_ref.k, manipulability=base_ref.manipulability, dv_dq5=base_ref.dv_dq5, f_hat=f_hat,
         q0=s.q0, q0_cmd=base_ref.q0_cmd, phi=s.phi, v_obj=base_ref.v_obj, v_p=base_ref.v_p,
