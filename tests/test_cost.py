@@ -17,7 +17,7 @@ def _trace(n=200, seed=0):
     return Trace(t=t, q0=0.3 * f(), q0_dot=f(), q0_cmd=f(), phi=jnp.cumsum(f()) * 0.01, k=jnp.tanh(f()),
                  manipulability=0.05 + 0.01 * jnp.abs(f()), v_obj=jnp.abs(f()), f_hum=f(3), f_hat=f(3),
                  obj_pos=f(3), obj_vel=f(3), obj_des=f(2), base_pos=f(3), ctrl=f(6), x_err=f(3),
-                 fallen=jnp.zeros(n, bool).at[-5:].set(True))
+                 fallen=jnp.zeros(n, bool).at[-5:].set(True), diverged=jnp.zeros(n, bool))
 
 
 def test_metrics_match_numpy():

@@ -102,6 +102,15 @@ def test_fall_is_flagged_and_frozen(robot, short_rollout):
     first = int(np.argmax(np.asarray(tr.fallen)))
     assert np.all(np.isfinite(np.asarray(tr.q0)))
     np.testing.assert_allclose(np.asarray(tr.q0[first:]), float(tr.q0[first]))  # frozen
+    assert not bool(tr.diverged[-1])  # it fell; nothing went non-finite
+
+
+def test_divergence_is_flagged_apart_from_a_fall(robot, short_rollout):
+    d0 = rb.mjx_data(robot, rb.rest_qpos(robot, payload_mass=1.0))
+    d0 = d0.replace(qvel=d0.qvel.at[0].set(jnp.nan))
+    tr = short_rollout(P.as_arrays(P.PAPER), human.scenario("paper"), d0)
+    assert bool(tr.diverged[-1]) and bool(tr.fallen[-1])
+    assert np.all(np.isfinite(np.asarray(tr.q0)))
 
 
 def test_rollout_vmaps_over_params(robot, short_rollout):

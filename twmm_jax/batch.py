@@ -34,6 +34,32 @@ def make_evaluate(
     return evaluate
 
 
+# Over a scenario set: the worst case for the extremes, the mean for everything else.
+_WORST = ("force_peak", "pitch_max", "fell", "diverged")
+
+
+def aggregate(ev: Evaluation) -> Evaluation:
+    """One Evaluation from a scenario axis (the leading one): max of the extremes and the flags,
+    the mean of every other metric and of the loss."""
+    metrics = cost.Metrics(**{
+        name: (jnp.max if name in _WORST else jnp.mean)(getattr(ev.metrics, name), axis=0)
+        for name in cost.Metrics._fields
+    })
+    return Evaluation(metrics=metrics, loss=jnp.mean(ev.loss, axis=0))
+
+
+def make_set_evaluate(
+    robot: rb.Robot, n_steps: int, decimation: int = 10, weights: cost.LossWeights = cost.LossWeights(), **rollout_kw
+) -> Callable[[P.Params, human.Scenario], Evaluation]:
+    """evaluate(params, scenarios): make_evaluate's over a stacked scenario set, then aggregate()."""
+    one = make_evaluate(robot, n_steps, decimation, weights, **rollout_kw)
+
+    def evaluate(params: P.Params, scenarios: human.Scenario) -> Evaluation:
+        return aggregate(jax.vmap(one, in_axes=(None, 0))(params, scenarios))
+
+    return evaluate
+
+
 def _pad(tree, size: int):
     """Pad every leaf's leading axis to `size` by repeating its last row."""
     def pad(a):

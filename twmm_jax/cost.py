@@ -20,6 +20,7 @@ class Metrics(NamedTuple):
     pitch_max: jax.Array  # max |q0|, rad
     pitch_rate_rms: jax.Array  # RMS q0', rad/s
     fell: jax.Array  # 1.0 if the robot fell or diverged, else 0.0
+    diverged: jax.Array  # 1.0 if the simulation produced a NaN or inf (then fell is 1.0 too)
     v_end: jax.Array  # V (33) at the end of the hold
     v_moving: jax.Array  # the largest V while the object moved faster than v_a (k > 0)
     phi_change: jax.Array  # heading at the end less the heading at the start, rad
@@ -55,6 +56,7 @@ def metrics(trace: Trace, dt: float) -> Metrics:
         pitch_max=jnp.max(jnp.abs(q0)),
         pitch_rate_rms=_safe_sqrt(jnp.mean(trace.q0_dot**2)),
         fell=trace.fallen[-1].astype(q0.dtype),
+        diverged=trace.diverged[-1].astype(q0.dtype),
         v_end=trace.manipulability[-1],
         v_moving=jnp.max(jnp.where(moving, trace.manipulability, 0.0)),
         phi_change=trace.phi[-1] - trace.phi[0],

@@ -76,3 +76,45 @@ def paper_figures(trace, out_dir, *, label: str = "", compare=None, compare_labe
     ax.legend(fontsize=8)
     paths.append(_save(fig, out / "fig14_manipulability.png"))
     return paths
+
+
+def pareto_front(burden: np.ndarray, stability: np.ndarray) -> np.ndarray:
+    """Indices of the points no other point beats on both (both minimised), by burden."""
+    order = np.lexsort((stability, burden))
+    front, best = [], np.inf
+    for i in order:
+        if stability[i] < best:
+            front.append(i)
+            best = stability[i]
+    return np.asarray(front, dtype=int)
+
+
+def sweep_pareto(df, path, *, x: str = "force_rms", y: str = "pitch_max") -> pathlib.Path:
+    """Burden against stability for every row that did not fall, the Pareto front drawn over it."""
+    ok = df[df["status"] == "ok"]
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    ax.scatter(ok[x], ok[y], s=6, alpha=0.4, label=f"rows ({len(ok)} ok of {len(df)})")
+    if len(ok):
+        front = ok.iloc[pareto_front(ok[x].to_numpy(), ok[y].to_numpy())]
+        ax.plot(front[x], front[y], "r.-", label=f"Pareto front ({len(front)})")
+    ax.set_xlabel("human burden: RMS |F_hum| [N]" if x == "force_rms" else x)
+    ax.set_ylabel("max |q0| [rad]" if y == "pitch_max" else y)
+    ax.legend()
+    return _save(fig, pathlib.Path(path))
+
+
+def sweep_sensitivity(df, param: str, metrics, path, *, log: bool = False) -> pathlib.Path:
+    """Each metric against one swept parameter; rows that fell drawn as red crosses."""
+    metrics = list(metrics)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(3.2 * len(metrics), 3.0), squeeze=False)
+    ok = df["status"] == "ok"
+    for ax, m in zip(axes[0], metrics):
+        ax.scatter(df.loc[ok, param], df.loc[ok, m], s=5, alpha=0.4)
+        ax.scatter(df.loc[~ok, param], df.loc[~ok, m], s=8, c="r", marker="x", label="fell")
+        if log:
+            ax.set_xscale("log")
+        ax.set_xlabel(param)
+        ax.set_ylabel(m)
+    if (~ok).any():
+        axes[0][0].legend()
+    return _save(fig, pathlib.Path(path))

@@ -43,6 +43,7 @@ class Trace(NamedTuple):
     ctrl: jax.Array  # (6,) applied torques, N m
     x_err: jax.Array  # (3,) control point's displacement from its rest point, Sigma_R, m
     fallen: jax.Array  # bool: fallen or diverged by now (the state is frozen from then on)
+    diverged: jax.Array  # bool: the simulation produced a NaN or inf by now (a subset of fallen)
 
 
 class _Carry(NamedTuple):
@@ -51,6 +52,7 @@ class _Carry(NamedTuple):
     obj_vel: jax.Array  # (3,) handled point's velocity after the last step
     obj_acc: jax.Array  # (3,) and its acceleration over the last step
     fallen: jax.Array
+    diverged: jax.Array
 
 
 def _hand_force(robot: rb.Robot, d: mjx.Data, force: jax.Array) -> jax.Array:
@@ -110,7 +112,7 @@ def make_rollout(
         origin = t0.ee_pos[:2]
         carry = _Carry(
             d=d, ctrl_state=controller.init(params, s0, _to_robot_frame(s0.phi, human.weight_force(sc))), obj_vel=t0.ee_vel, obj_acc=jnp.zeros(3, t0.ee_vel.dtype),
-            fallen=jnp.array(False),
+            fallen=jnp.array(False), diverged=jnp.array(False),
         )
 
         def one_step(c: _Carry, _):
@@ -123,8 +125,9 @@ def make_rollout(
             d_next = mjx.step(m, d.replace(ctrl=torques, xfrc_applied=xfrc))
             s_next = rb.sense(robot, d_next)
             tr_next = rb.truth(robot, d_next)
-            ok = jnp.isfinite(d_next.qpos).all() & jnp.isfinite(d_next.qvel).all() & (jnp.abs(s_next.q0) < fall_pitch)
-            fallen = c.fallen | ~ok
+            finite = jnp.isfinite(d_next.qpos).all() & jnp.isfinite(d_next.qvel).all()
+            fallen = c.fallen | ~(finite & (jnp.abs(s_next.q0) < fall_pitch))
+            diverged = c.diverged | (~c.fallen & ~finite)
             # divergence guard: once fallen, the state is frozen (fixed shapes, finite values)
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(fallen, b, a), new, old)  # noqa: E731
             d_next = keep(d_next, d)
@@ -137,9 +140,9 @@ def make_rollout(
                 t=d_next.time, q0=s_next.q0, q0_dot=s_next.q0_dot, q0_cmd=info.q0_cmd, phi=s_next.phi, k=info.k,
                 manipulability=info.manipulability, v_obj=info.v_obj, f_hum=jnp.where(fallen, 0.0, f_hum),
                 f_hat=info.f_hat, obj_pos=tr_next.ee_pos, obj_vel=obj_vel, obj_des=origin + des,
-                base_pos=d_next.qpos[:3], ctrl=torques, x_err=info.x_err, fallen=fallen,
+                base_pos=d_next.qpos[:3], ctrl=torques, x_err=info.x_err, fallen=fallen, diverged=diverged,
             )
-            return _Carry(d_next, cstate, obj_vel, obj_acc, fallen), row
+            return _Carry(d_next, cstate, obj_vel, obj_acc, fallen, diverged), row
 
         def segment(c: _Carry):
             c, rows = jax.lax.scan(one_step, c, None, length=decimation)

@@ -1,0 +1,118 @@
+"""Scenario sets: named trajectories plus randomised humans and objects, stacked for vmap.
+
+A set is what the tuner trains on and the sweeps evaluate on, so that a tuned controller is robust
+to the partner rather than fitted to one human. Draws (each independent, from one seed):
+
+- the human's impedance: each of M, D, K per axis is Tsuji's value times exp(sigma * N(0, 1))
+  (log-normal, median Tsuji's value; sigma = `impedance_sigma`, 0.3 by default: about +-35 %);
+- the object's mass: uniform on `mass_range` kg (the paper carries 1 kg), weight m g.
+
+The randomised scenarios reuse the named trajectories in turn. Scenarios of different lengths
+are padded to one knot count (knots appended past the end at the last velocity) and run for the
+longest duration: a shorter one simply holds still longer.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from twmm_jax import human
+
+
+class ScenarioSet(NamedTuple):
+    """A stacked batch of scenarios (a leading axis S on every leaf) and their labels."""
+
+    scenarios: human.Scenario
+    labels: tuple[str, ...]
+    duration: float  # s: the longest scenario's (padding knots lie past every scenario's end)
+
+    @property
+    def size(self) -> int:
+        return len(self.labels)
+
+
+class SetSpec(NamedTuple):
+    """How to build a ScenarioSet (the tuner's and the sweeps' `scenarios` config)."""
+
+    names: tuple[str, ...] = ("paper",)
+    n_random: int = 0  # randomised humans and objects on top of the named scenarios as given
+    seed: int = 0
+    impedance_sigma: float = 0.3
+    mass_range: tuple[float, float] = (0.5, 1.5)  # kg
+
+
+def check_spec(spec: SetSpec) -> SetSpec:
+    """A one-line ValueError naming what is wrong in a SetSpec."""
+    if not spec.names:
+        raise ValueError("scenarios.names is empty")
+    for n in spec.names:
+        if n not in human.SCENARIOS:
+            raise ValueError(f"unknown scenario {n!r} in scenarios.names; known: {', '.join(human.SCENARIOS)}")
+    if int(spec.n_random) != spec.n_random or spec.n_random < 0:
+        raise ValueError(f"scenarios.n_random must be a non-negative integer, got {spec.n_random!r}")
+    if not np.isfinite(spec.impedance_sigma) or spec.impedance_sigma < 0:
+        raise ValueError(f"scenarios.impedance_sigma must be >= 0, got {spec.impedance_sigma!r}")
+    lo, hi = spec.mass_range
+    if not (0 < lo <= hi):
+        raise ValueError(f"scenarios.mass_range must be 0 < low <= high kg, got {list(spec.mass_range)}")
+    return spec
+
+
+def randomised(base: human.Scenario, rng: np.random.Generator, spec: SetSpec, gravity: float) -> human.Scenario:
+    """`base`'s trajectory with a human and an object drawn as the module docstring says."""
+    def draw(value):
+        return np.asarray(value, float) * np.exp(spec.impedance_sigma * rng.normal(size=2))
+
+    mass = rng.uniform(*spec.mass_range)
+    return human.make_scenario(
+        np.asarray(base.t_knots), np.asarray(base.v_knots), human_m=draw(human.TSUJI_M), human_d=draw(human.TSUJI_D),
+        human_k=draw(human.TSUJI_K), object_weight=mass * gravity,
+    )
+
+
+def pad_knots(sc: human.Scenario, n_knots: int) -> human.Scenario:
+    """The same scenario with `n_knots` knots: extra ones 1 s apart past the end, at the last velocity."""
+    t, v = np.asarray(sc.t_knots), np.asarray(sc.v_knots)
+    extra = n_knots - t.size
+    if extra < 0:
+        raise ValueError(f"cannot pad {t.size} knots down to {n_knots}")
+    t = np.concatenate([t, t[-1] + np.arange(1, extra + 1, dtype=float)])
+    v = np.concatenate([v, np.repeat(v[-1:], extra, axis=0)])
+    return sc._replace(t_knots=jnp.asarray(t, sc.t_knots.dtype), v_knots=jnp.asarray(v, sc.v_knots.dtype))
+
+
+def stack(items: Sequence[human.Scenario], labels: Sequence[str]) -> ScenarioSet:
+    """Stack scenarios (padded to one knot count) into a ScenarioSet."""
+    duration = max(human.duration(s) for s in items)
+    n = max(int(np.size(s.t_knots)) for s in items)
+    padded = [pad_knots(s, n) for s in items]
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *padded)
+    return ScenarioSet(batch, tuple(labels), duration)
+
+
+def build(spec: SetSpec, gravity: float) -> ScenarioSet:
+    """The named scenarios, then spec.n_random randomised ones (trajectories taken in turn).
+
+    gravity: the model's, m/s^2 (robot.geometry.gravity), for the objects' weights.
+    """
+    check_spec(spec)
+    rng = np.random.default_rng(spec.seed)
+    items = [human.scenario(n) for n in spec.names]
+    labels = list(spec.names)
+    for i in range(spec.n_random):
+        name = spec.names[i % len(spec.names)]
+        items.append(randomised(human.scenario(name), rng, spec, gravity))
+        labels.append(f"{name}~{i}")
+    return stack(items, labels)
+
+
+def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
+    """The evaluation set: the other trajectories, and humans and objects not trained on."""
+    return SetSpec(names=("stop_and_go", "turn", "slow", "fast"), n_random=n_random, seed=seed,
+                   impedance_sigma=0.4, mass_range=(0.5, 1.5))
+
+
+__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "pad_knots", "randomised", "stack"]
