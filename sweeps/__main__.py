@@ -69,8 +69,10 @@ def _run(args) -> int:
             raise ValueError(f"--horizon must be positive, got {args.horizon}")
         space = space._replace(horizon=args.horizon)
     from twmm_jax import devices as D
+    from twmm_jax import precision
 
     D.initialize_distributed()
+    precision.enable_compilation_cache()  # forward executables only: safe to cache (see precision.py)
     import jax
 
     from sweeps import run as R

@@ -1,4 +1,4 @@
-"""A sweep's on-disk dataset: DIR/sweep.json (the resolved space) and Parquet part files.
+"""A sweep's on-disk dataset: DIR/_sweep.json (the resolved space) and Parquet part files.
 
 Each part holds a contiguous run of rows and is written atomically (a temporary name, then
 os.replace), so a killed sweep leaves only whole parts; the rows already written are read back
@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-MANIFEST = "sweep.json"
+MANIFEST = "_sweep.json"  # a leading "_" or ".": pyarrow and pandas skip it when reading DIR as a dataset
 META_KEY = b"twmm_jax"
 STATUS = ("ok", "fell", "diverged")
 
@@ -41,7 +41,7 @@ def prepare(out: pathlib.Path, manifest: dict[str, Any], resume: bool) -> None:
             raise ValueError(f"{out} already holds rows of this sweep; pass --resume to continue it")
     elif resume and parts(out):
         raise ValueError(f"{out} has part files but no {MANIFEST}; it was not made by this command")
-    for stale in out.glob("*.parquet.tmp*"):  # a part in flight when a run was killed
+    for stale in out.glob(".part-*.tmp*"):  # a part in flight when a run was killed
         stale.unlink()
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True))
@@ -63,7 +63,7 @@ def write_part(out: pathlib.Path, columns: dict[str, np.ndarray], metadata: dict
     rows = columns["row"]
     table = pa.table(columns).replace_schema_metadata({META_KEY: json.dumps(metadata, sort_keys=True).encode()})
     final = pathlib.Path(out) / f"part-{int(rows[0]):08d}-{int(rows[-1]):08d}-{tag}.parquet"
-    tmp = final.with_name(final.name + f".tmp{os.getpid()}")
+    tmp = final.with_name(f".{final.name}.tmp{os.getpid()}")
     pq.write_table(table, tmp)
     os.replace(tmp, final)
     return final

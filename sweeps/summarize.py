@@ -12,14 +12,14 @@ SENSITIVITY = ("loss", "force_rms", "pitch_max", "v_end")
 
 
 def summarize(out: str | pathlib.Path, *, top: int = 5) -> dict[str, Any]:
-    """Write DIR/summary/{best.csv, pareto.csv, pareto.png, sensitivity_<param>.png}; return the tables."""
+    """Write DIR/_summary/{best.csv, pareto.csv, pareto.png, sensitivity_<param>.png}; return the tables."""
     from twmm_jax import plots
 
     out = pathlib.Path(out)
     df = dataset.read(out)
     meta = dataset.metadata(out)
     params = list(meta["space"]["params"])
-    dest = out / "summary"
+    dest = out / "_summary"  # "_": skipped by readers of DIR as a Parquet dataset
     dest.mkdir(exist_ok=True)
     ok = df[df["status"] == "ok"]
     best = {"loss": ok.nsmallest(top, "loss")}

@@ -270,6 +270,9 @@ def _settled_height(robot: Robot, qpos: np.ndarray, payload_mass: float) -> floa
     return float(0.5 * (lo + hi))
 
 
+_forward = jax.jit(mjx.forward)
+
+
 def mjx_data(robot: Robot, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:
     """mjx.Data at (qpos, qvel) after mjx.forward, jit- and vmap-able.
 
@@ -280,5 +283,6 @@ def mjx_data(robot: Robot, qpos: jax.Array, qvel: jax.Array | None = None) -> mj
     m = robot.mjx_model
     d = mjx.make_data(m)
     qvel = jnp.zeros(m.nv, d.qvel.dtype) if qvel is None else qvel
-    # jnp.array copies: jnp.asarray of a live MjData view can alias its memory on the CPU
-    return mjx.forward(m, d.replace(qpos=jnp.array(qpos, d.qpos.dtype), qvel=jnp.array(qvel, d.qvel.dtype)))
+    # jnp.array copies: jnp.asarray of a live MjData view can alias its memory on the CPU.
+    # jitted: called eagerly, mjx.forward compiles each of its ~1000 primitives on its own (25 s here)
+    return _forward(m, d.replace(qpos=jnp.array(qpos, d.qpos.dtype), qvel=jnp.array(qvel, d.qvel.dtype)))
