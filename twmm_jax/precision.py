@@ -31,10 +31,12 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> pathlib.P
 def no_cache_writes():
     """Compile without writing to the persistent cache inside this block (reads still happen).
 
-    On the CPU, jax 0.10.2's XLA aborts the whole process (no Python exception) while serialising
+    On the CPU, jax 0.10.2's XLA once aborted the whole process (no Python exception) while serialising
     some executables of gradients through mjx.step into the cache (seen twice here, for a vmapped
     reverse-mode gradient and for the forward-mode one); compiling them without a cache write
-    works. JAX reads the minimum compile time at every write, so raising it skips the write.
+    works. Later the tuner's vmapped reverse-mode step was written and read back without trouble
+    (tune.optimize caches; TWMM_JAX_NO_CACHE=1 turns that off). The gradient tests keep this guard.
+    JAX reads the minimum compile time at every write, so raising it skips the write.
     """
     key = "jax_persistent_cache_min_compile_time_secs"
     old = getattr(jax.config, key)

@@ -1,0 +1,87 @@
+"""The tuner's configuration and coordinates: defaults, file and flags, one-line errors before any
+compilation, and the bounded log-sigmoid transform."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tune import config as C
+from tune import optimize as O
+from tune import transform as T
+from twmm_jax.control import params as P
+
+
+def test_defaults_resolve_for_cpu_and_gpu():
+    for gpu in (False, True):
+        cfg = C.resolve(C.defaults(gpu))
+        assert cfg["tune"]["params"] == list(C.DEFAULT_PARAMS)
+        for n in C.DEFAULT_PARAMS:  # every start lies strictly inside its bounds
+            lo, hi = cfg["bounds"][n]
+            assert lo < getattr(P.PAPER, n) < hi
+    assert C.defaults(True)["tune"]["starts"] > C.defaults(False)["tune"]["starts"]
+
+
+def test_file_then_flags_override(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('[tune]\niterations = 7\nlearning_rate = 0.2\n[bounds]\nwheel_kp = [100.0, 5000.0]\n'
+                 '[weights]\nburden = 3.0\n')
+    args = O.parser().parse_args(["--config", str(f), "--iterations", "9", "--weights.fall", "20", "--params",
+                                  "wheel_kp,v_a", "--scenarios.n_random", "2"])
+    cfg = O.configuration(args, gpu=False)
+    assert cfg["tune"]["iterations"] == 9 and cfg["tune"]["learning_rate"] == 0.2
+    assert cfg["weights"]["burden"] == 3.0 and cfg["weights"]["fall"] == 20.0
+    assert cfg["tune"]["params"] == ["wheel_kp", "v_a"] and cfg["bounds"]["wheel_kp"] == [100.0, 5000.0]
+    assert cfg["scenarios"]["n_random"] == 2
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--params", "wheel_kp,wheel_kq"], "unknown parameter 'wheel_kq'"),
+    (["--optimizer", "adamax2"], "unknown optimizer 'adamax2'"),
+    (["--method", "annealing"], "unknown method 'annealing'"),
+    (["--learning-rate", "0"], "tune.learning_rate must be a positive number"),
+    (["--learning-rate", "-0.1"], "tune.learning_rate must be a positive number"),
+    (["--bounds.wheel_kp", "5000,100"], "bounds.wheel_kp = [5000, 100] is empty or inverted"),
+    (["--bounds.wheel_kp", "1000,5000"], "does not hold the start value 900"),
+    (["--iterations", "0"], "tune.iterations must be a positive integer"),
+    (["--scenarios.names", "paper,moon"], "unknown scenario 'moon' in scenarios.names"),
+])
+def test_bad_flag_is_a_one_line_error_before_compiling(tmp_path, capsys, argv, message):
+    assert O.main([*argv, "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and message in err and "\n" not in err
+    assert not (tmp_path / "run").exists()  # nothing written, nothing compiled
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[tune]\nlearning_rat = 0.1\n", "unknown config key tune.learning_rat"),
+    ("[tunes]\nx = 1\n", "unknown config section [tunes]"),
+    ("[bounds]\nwheel_kq = [1.0, 2.0]\n", "unknown parameter 'wheel_kq' in [bounds]"),
+    ("[tune]\noptimizer = 'adamm'\n", "unknown optimizer 'adamm'"),
+    ("[tune\n", "is not valid TOML"),
+])
+def test_bad_config_file_is_a_one_line_error(tmp_path, capsys, text, message):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    assert O.main(["--config", str(f), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+
+
+def test_transform_round_trip_and_bounds():
+    low, high = np.array([1.0, 0.01]), np.array([1e4, 0.3])
+    theta = np.array([900.0, 0.06])
+    z = T.to_z(theta, low, high)
+    np.testing.assert_allclose(np.asarray(T.to_params(jnp.asarray(z), low, high)), theta, rtol=1e-12)
+    far = np.asarray(T.to_params(jnp.array([-50.0, 50.0]), low, high))
+    assert low[0] <= far[0] < low[0] * 1.001 and high[1] * 0.999 < far[1] <= high[1]
+    # d theta / dz by the closed form: theta (log hi - log lo) s (1 - s)
+    g = jax.jacfwd(lambda z: T.to_params(z, low, high))(jnp.asarray(z))
+    s = 1 / (1 + np.exp(-z))
+    np.testing.assert_allclose(np.diag(np.asarray(g)), theta * np.log(high / low) * s * (1 - s), rtol=1e-10)
+    with pytest.raises(ValueError, match="on or outside its bounds"):
+        T.to_z(np.array([1.0, 0.06]), low, high)
+
+
+def test_resume_without_a_run_is_an_error(tmp_path, capsys):
+    assert O.main(["--resume", str(tmp_path)]) == 2
+    assert "not a tuning run to resume" in capsys.readouterr().err

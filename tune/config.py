@@ -1,0 +1,189 @@
+"""The tuner's configuration: defaults, a TOML file, flags over it, and validation before any
+compilation (every mistake a one-line ValueError naming the key or value).
+
+    [tune]
+    method = "gradient"          # gradient | cmaes | random
+    params = ["wheel_kp", ...]   # what is tuned (default: Table IV's gains, v_a and alpha)
+    base = "paper"               # the untuned fields and the start: "paper" or "table-iv"
+    optimizer = "adam"           # any of OPTIMIZERS, wrapped in global-norm clipping
+    learning_rate = 0.05         # in the transformed (unbounded) coordinates
+    schedule = "cosine"          # constant | cosine (warm-up, then cosine decay)
+    clip_norm = 1.0
+    iterations = 40
+    starts = 8                   # population of independent starts (vmapped)
+    start_spread = 0.3           # their spread around the start, in transformed coordinates
+    seed = 0
+    horizon = 0.0                # s; 0: the scenarios' whole length
+    precision = "float32"
+    checkpoint_every = 1
+    budget = 0                   # cmaes / random: rollouts; 0: the gradient run's (iterations x starts x scenarios)
+
+    [bounds]                     # per tuned parameter, [low, high] (default: DEFAULT_BOUNDS)
+    wheel_kp = [90.0, 9000.0]
+
+    [weights]                    # cost.LossWeights fields
+    burden = 1.0
+
+    [scenarios]                  # twmm_jax.scenarios.SetSpec fields: what is trained on
+    names = ["paper"]
+    n_random = 15
+
+    [evaluate]                   # the held-out set of tune.evaluate (SetSpec fields)
+    names = ["stop_and_go", "turn", "slow", "fast"]
+    n_random = 8
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from twmm_jax import cost
+from twmm_jax import scenarios as S
+from twmm_jax.control import params as P
+
+METHODS = ("gradient", "cmaes", "random")
+OPTIMIZERS = ("adam", "adamw", "adabelief", "lion", "rmsprop", "sgd", "nadam", "lamb")
+SCHEDULES = ("constant", "cosine")
+BASES = {"paper": P.PAPER, "table-iv": P.TABLE_IV}
+# Table IV's gains, v_a and alpha (the paper's open problem); the rest stay as they are.
+DEFAULT_PARAMS = ("posture_kp", "posture_kv", "wheel_kp", "wheel_kv", "config_kp", "config_kv", "g_dob", "g_rob",
+                  "imp_m", "imp_d", "imp_k", "v_a", "alpha")
+
+
+def _default_bounds(name: str) -> tuple[float, float]:
+    """A decade either side of the working value for gains (inside Params' bounds); v_a from 1 to
+    30 cm/s (walking speeds), alpha from 10 to 3000 s/m (a switch 10 cm/s to 0.3 mm/s wide)."""
+    if name == "v_a":
+        return (0.01, 0.3)
+    if name == "alpha":
+        return (10.0, 3000.0)
+    lo, hi = P.BOUNDS[name]
+    v = float(getattr(P.PAPER, name))
+    return (max(v / 10, lo, 1e-6), min(v * 10, hi))
+
+
+DEFAULT_BOUNDS = {n: _default_bounds(n) for n in P.FIELDS}
+
+TUNE_DEFAULTS: dict[str, Any] = {
+    "method": "gradient", "params": list(DEFAULT_PARAMS), "base": "paper", "optimizer": "adam",
+    "learning_rate": 0.05, "schedule": "cosine", "clip_norm": 1.0, "iterations": 40, "starts": 8,
+    "start_spread": 0.3, "seed": 0, "horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0,
+}
+# What a 2-core CPU finishes in about 15 minutes (compilation included); a GPU takes the full size.
+CPU_SIZE = {"tune": {"iterations": 12, "starts": 2}, "scenarios": {"names": ["short"], "n_random": 0},
+            "evaluate": {"names": ["short"], "n_random": 2}}
+GPU_SIZE = {"tune": {"iterations": 60, "starts": 8}, "scenarios": {"names": ["paper"], "n_random": 15},
+            "evaluate": {"names": ["paper", "stop_and_go", "turn", "slow", "fast"], "n_random": 8}}
+SECTIONS = ("tune", "bounds", "weights", "scenarios", "evaluate")
+
+
+def defaults(gpu: bool) -> dict[str, Any]:
+    """The resolved default configuration for a GPU or a CPU run."""
+    size = GPU_SIZE if gpu else CPU_SIZE
+    held = S.held_out()
+    return {
+        "tune": {**TUNE_DEFAULTS, **size["tune"]},
+        "bounds": {},
+        "weights": cost.LossWeights()._asdict(),
+        "scenarios": {**S.SetSpec()._asdict(), **size["scenarios"]},
+        "evaluate": {**held._asdict(), **size["evaluate"]},
+    }
+
+
+def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """base with override's sections laid over it; unknown sections or keys are errors."""
+    out = {k: dict(v) for k, v in base.items()}
+    for section, values in override.items():
+        if section not in SECTIONS:
+            raise ValueError(f"unknown config section [{section}]; known: {', '.join(SECTIONS)}")
+        if not isinstance(values, dict):
+            raise ValueError(f"config section [{section}] must be a table")
+        for key, value in values.items():
+            if section != "bounds" and key not in out[section]:
+                raise ValueError(f"unknown config key {section}.{key}; known: {', '.join(out[section])}")
+            out[section][key] = value
+    return out
+
+
+def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Validate a merged configuration and fill the bounds of every tuned parameter."""
+    t = cfg["tune"]
+    if t["method"] not in METHODS:
+        raise ValueError(f"unknown method {t['method']!r}; known: {', '.join(METHODS)}")
+    if t["optimizer"] not in OPTIMIZERS:
+        raise ValueError(f"unknown optimizer {t['optimizer']!r}; known: {', '.join(OPTIMIZERS)}")
+    if t["schedule"] not in SCHEDULES:
+        raise ValueError(f"unknown schedule {t['schedule']!r}; known: {', '.join(SCHEDULES)}")
+    if t["base"] not in BASES:
+        raise ValueError(f"unknown base {t['base']!r}; known: {', '.join(BASES)}")
+    if t["precision"] not in ("float32", "float64"):
+        raise ValueError(f"tune.precision must be float32 or float64, got {t['precision']!r}")
+    _number(t, "learning_rate", positive=True)
+    _number(t, "clip_norm", positive=True)
+    _number(t, "start_spread", positive=False)
+    _number(t, "horizon", positive=False)
+    for key in ("iterations", "starts", "checkpoint_every"):
+        if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 1:
+            raise ValueError(f"tune.{key} must be a positive integer, got {t[key]!r}")
+    for key in ("seed", "budget"):
+        if not isinstance(t[key], int) or t[key] < 0:
+            raise ValueError(f"tune.{key} must be a non-negative integer, got {t[key]!r}")
+    names = t["params"]
+    if isinstance(names, str):
+        names = [n for n in names.split(",") if n]
+    if not names:
+        raise ValueError("tune.params is empty: name at least one parameter to tune")
+    for n in names:
+        if n not in P.FIELDS:
+            raise ValueError(f"unknown parameter {n!r} in tune.params; known: {', '.join(P.FIELDS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"tune.params names {next(n for n in names if names.count(n) > 1)!r} twice")
+    t["params"] = list(names)
+    for n in cfg["bounds"]:
+        if n not in P.FIELDS:
+            raise ValueError(f"unknown parameter {n!r} in [bounds]; known: {', '.join(P.FIELDS)}")
+    bounds = {}
+    base = BASES[t["base"]]
+    for n in names:
+        b = cfg["bounds"].get(n, DEFAULT_BOUNDS[n])
+        if not (isinstance(b, (list, tuple)) and len(b) == 2 and all(isinstance(x, (int, float)) for x in b)):
+            raise ValueError(f"bounds.{n} must be [low, high], got {b!r}")
+        lo, hi = float(b[0]), float(b[1])
+        if not (math.isfinite(lo) and math.isfinite(hi)) or lo >= hi:
+            raise ValueError(f"bounds.{n} = [{lo:g}, {hi:g}] is empty or inverted")
+        if lo <= 0:
+            raise ValueError(f"bounds.{n} low must be > 0 (tuned on a log scale), got {lo:g}")
+        plo, phi = P.BOUNDS[n]
+        if lo < plo or hi > phi:
+            raise ValueError(f"bounds.{n} = [{lo:g}, {hi:g}] leaves the parameter's range [{plo:g}, {phi:g}]")
+        start = float(getattr(base, n))
+        if not lo < start < hi:
+            raise ValueError(f"bounds.{n} = [{lo:g}, {hi:g}] does not hold the start value {start:g} (base {t['base']})")
+        bounds[n] = [lo, hi]
+    cfg["bounds"] = bounds
+    for key, value in cfg["weights"].items():
+        if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise ValueError(f"weights.{key} must be a finite number >= 0, got {value!r}")
+    for section in ("scenarios", "evaluate"):
+        spec = S.SetSpec(**cfg[section])
+        spec = spec._replace(names=tuple(spec.names), mass_range=tuple(spec.mass_range))
+        try:
+            S.check_spec(spec)
+        except ValueError as e:
+            raise ValueError(str(e).replace("scenarios.", f"{section}.")) from None
+        cfg[section] = {**spec._asdict(), "names": list(spec.names), "mass_range": list(spec.mass_range)}
+    return cfg
+
+
+def _number(t: dict, key: str, positive: bool) -> None:
+    v = t[key]
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or (positive and v == 0):
+        raise ValueError(f"tune.{key} must be a {'positive' if positive else 'non-negative'} number, got {v!r}")
+
+
+def set_spec(section: dict[str, Any]) -> S.SetSpec:
+    return S.SetSpec(**{**section, "names": tuple(section["names"]), "mass_range": tuple(section["mass_range"])})
+
+
+__all__ = ["BASES", "DEFAULT_BOUNDS", "DEFAULT_PARAMS", "METHODS", "OPTIMIZERS", "SCHEDULES", "defaults", "merge",
+           "resolve", "set_spec"]

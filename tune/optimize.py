@@ -1,0 +1,217 @@
+"""python -m tune.optimize: tune the controller against the human's burden and the robot's stability.
+
+    python -m tune.optimize --out runs/tune                    # the default run (CPU- or GPU-sized)
+    python -m tune.optimize --config my.toml --iterations 100 --out DIR
+    python -m tune.optimize --method cmaes --out DIR            # a baseline, same rollout budget
+    python -m tune.optimize --resume DIR                        # continue a killed run
+
+Every config key is a flag: [tune] keys as --key (dashes for underscores), the other sections as
+--section.key (e.g. --weights.burden 2, --scenarios.n_random 3, --bounds.wheel_kp 100,5000).
+Writes DIR/config.toml, history.parquet, checkpoint.pkl, best_params.json, loss_curves.png,
+paper_vs_tuned.png and the held-out evaluation (tune.evaluate).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+import tomllib
+from typing import Any
+
+from tune import checkpoint as CK
+from tune import config as C
+
+CONFIG = "config.toml"
+
+
+def _flag_type(default):
+    if isinstance(default, bool):
+        return lambda s: s.lower() in ("1", "true", "yes")
+    if isinstance(default, int):
+        return int
+    if isinstance(default, float):
+        return float
+    if isinstance(default, (list, tuple)):
+        return lambda s: [_scalar(x) for x in s.split(",") if x]
+    return str
+
+
+def _scalar(s: str):
+    for cast in (int, float):
+        try:
+            return cast(s)
+        except ValueError:
+            pass
+    return s
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m tune.optimize", description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog="\n".join(__doc__.splitlines()[2:]))
+    ap.add_argument("--config", help="a TOML file of [tune], [bounds], [weights], [scenarios], [evaluate]")
+    ap.add_argument("--out", help="the run directory")
+    ap.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
+    ap.add_argument("--devices", type=int, default=None, help="use only this many local devices")
+    ap.add_argument("--no-evaluate", action="store_true", help="skip the held-out evaluation at the end")
+    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: stop cleanly
+    base = C.defaults(gpu=False)
+    for key, default in base["tune"].items():
+        ap.add_argument(f"--{key.replace('_', '-')}", dest=f"tune.{key}", type=_flag_type(default), default=None,
+                        help=f"[tune] {key} (default {default!r} on a CPU)")
+    for section in ("weights", "scenarios", "evaluate"):
+        for key, default in base[section].items():
+            ap.add_argument(f"--{section}.{key}", dest=f"{section}.{key}", type=_flag_type(default), default=None,
+                            help=f"[{section}] {key}")
+    for name in C.DEFAULT_BOUNDS:
+        ap.add_argument(f"--bounds.{name}", dest=f"bounds.{name}", type=_flag_type([]), default=None,
+                        metavar="LOW,HIGH", help=argparse.SUPPRESS)
+    return ap
+
+
+def configuration(args, gpu: bool) -> dict[str, Any]:
+    """Defaults for the device, then the file, then the flags; validated."""
+    cfg = C.defaults(gpu)
+    if args.config:
+        try:
+            with open(args.config, "rb") as f:
+                cfg = C.merge(cfg, tomllib.load(f))
+        except OSError as e:
+            raise ValueError(f"cannot read config file {args.config}: {e.strerror}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"config file {args.config} is not valid TOML: {e}") from None
+    flags: dict[str, dict] = {}
+    for dest, value in vars(args).items():
+        if "." in dest and value is not None:
+            section, key = dest.split(".", 1)
+            flags.setdefault(section, {})[key] = value
+    return C.resolve(C.merge(cfg, flags))
+
+
+def _write_config(out: pathlib.Path, cfg: dict[str, Any]) -> None:
+    import tomli_w
+
+    (out / CONFIG).write_bytes(tomli_w.dumps(cfg).encode())
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return run(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\ninterrupted; the last checkpoint is kept: continue with --resume DIR", file=sys.stderr)
+        return 130
+
+
+def _device_is_gpu() -> bool:
+    import jax
+
+    return jax.default_backend() == "gpu"
+
+
+def run(args) -> int:
+    from twmm_jax import devices as D
+
+    D.initialize_distributed()
+    if args.resume:
+        out = pathlib.Path(args.resume)
+        if not (out / CONFIG).exists():
+            raise ValueError(f"{out} has no {CONFIG}: not a tuning run to resume")
+        with open(out / CONFIG, "rb") as f:
+            cfg = C.resolve(C.merge(C.defaults(False), tomllib.load(f)))
+        state = CK.load(out)
+    else:
+        if not args.out:
+            raise ValueError("--out DIR is required (or --resume DIR)")
+        gpu = _device_is_gpu()
+        cfg = configuration(args, gpu)
+        out = pathlib.Path(args.out)
+        if (out / CK.CHECKPOINT).exists():
+            raise ValueError(f"{out} already holds a tuning run; continue it with --resume {out} or choose another --out")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            _write_config(out, cfg)
+        except OSError as e:
+            raise ValueError(f"cannot write to {out}: {e.strerror or e}") from None
+        state = None
+    return _optimize(cfg, out, state, args)
+
+
+def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
+    t = cfg["tune"]
+    from twmm_jax import precision
+
+    precision.set_precision(t["precision"])
+    if os.environ.get("TWMM_JAX_NO_CACHE") != "1":  # a warm cache turns minutes of compilation into seconds
+        precision.enable_compilation_cache()
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from tune import methods as M
+    from tune import problem as PR
+    from tune import report
+    from twmm_jax import devices as D
+    from twmm_jax import robot as rb
+
+    devs = D.local_devices(args.devices)
+    robot = rb.load()
+    problem = PR.build(cfg, robot)
+    method = t["method"]
+    d, n_sc = len(problem.names), problem.scenarios.size
+    lam = M.population_size(method, t, d)
+    sharding = D.batch_sharding(D.batch_mesh(devs)) if len(devs) > 1 and lam % len(devs) == 0 else None
+    opt = M.METHODS[method](problem, t, sharding)
+    total = M.iterations_for(method, t, d, n_sc)
+    print(f"tune.optimize: {method} over {d} parameters, {lam} candidates x {n_sc} scenarios x {problem.n_steps} steps, "
+          f"{total} iterations, on {D.describe(devs)} ({jax.default_backend()}, {t['precision']})", file=sys.stderr)
+    if state is None:
+        rng = np.random.default_rng(t["seed"])
+        state = {"iteration": 0, "method": method, "search": opt.init(rng), "history": [], "elapsed": 0.0}
+        CK.save(out, state)
+    elif state["iteration"] >= total:
+        print(f"{out}: all {total} iterations are done", file=sys.stderr)
+    bar = tqdm(total=total, initial=state["iteration"], unit="it", disable=args.no_progress, file=sys.stderr,
+               dynamic_ncols=True, desc=method)
+    best = min((r["loss"] for r in state["history"] if r["finite"] and r["fell"] < 0.5), default=np.inf)
+    stop_at = total if args.stop_after is None else min(total, args.stop_after)
+    while state["iteration"] < stop_at:
+        t0 = time.perf_counter()
+        search, z, loss, aux, gnorm, finite = opt.advance(state["search"])
+        dt = time.perf_counter() - t0
+        i = state["iteration"]
+        rollouts = (i + 1) * lam * n_sc
+        new_rows = M.rows(method, i, problem, z, loss, aux, gnorm, finite, state["elapsed"] + dt, dt, rollouts)
+        state = {**state, "iteration": i + 1, "search": search, "history": state["history"] + new_rows,
+                 "elapsed": state["elapsed"] + dt}
+        ok = np.asarray(finite) & (np.asarray(aux["fell"]) < 0.5)
+        if ok.any():
+            best = min(best, float(np.min(np.asarray(loss)[ok])))
+        j = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(loss[j]):.4g}", best=f"{best:.4g}", burden=f"{float(aux['force_rms'][j]):.3g}N",
+                        pitch=f"{float(aux['pitch_max'][j]):.3g}", gnorm=f"{float(gnorm[j]):.3g}")
+        if state["iteration"] % t["checkpoint_every"] == 0 or state["iteration"] == total:
+            CK.save(out, state)
+    bar.close()
+    CK.save(out, state)
+    if state["iteration"] < total:
+        print(f"stopped after {state['iteration']} of {total} iterations; continue with --resume {out}", file=sys.stderr)
+        return 0
+    summary = report.finish(out, cfg, problem, state["history"], robot)
+    print(json.dumps(summary["best"], indent=1))
+    if not args.no_evaluate:
+        from tune import evaluate as EV
+
+        print(EV.format_table(EV.evaluate(out, robot=robot)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

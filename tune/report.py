@@ -1,0 +1,112 @@
+"""A finished run's outputs: best_params.json (tuned beside Table IV's and the working paper
+gains), the loss curves, and paper-vs-tuned time series on the paper's scenario."""
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Any
+
+import numpy as np
+
+from tune import config as C
+from twmm_jax.control import params as P
+
+BEST = "best_params.json"
+
+
+def best_row(history: list[dict[str, Any]]) -> dict[str, Any]:
+    """The lowest-loss candidate that neither fell nor went non-finite (else the lowest at all)."""
+    ok = [r for r in history if r["finite"] and r["fell"] < 0.5 and np.isfinite(r["loss"])]
+    pool = ok or [r for r in history if np.isfinite(r["loss"])] or history
+    return min(pool, key=lambda r: r["loss"])
+
+
+def tuned_params(cfg: dict[str, Any], best: dict[str, Any]) -> P.Params:
+    return C.BASES[cfg["tune"]["base"]]._replace(**{n: best[n] for n in cfg["tune"]["params"]})
+
+
+def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[str, Any]], robot) -> dict[str, Any]:
+    best = best_row(history)
+    tuned = tuned_params(cfg, best)
+    names = cfg["tune"]["params"]
+    summary = {
+        "method": cfg["tune"]["method"],
+        "best": {k: best[k] for k in ("iteration", "start", "loss", "force_rms", "pitch_max", "v_end", "fell", "rollouts")},
+        "tuned": {n: float(getattr(tuned, n)) for n in names},
+        "table_iv": {n: float(getattr(P.TABLE_IV, n)) for n in names},
+        "paper": {n: float(getattr(P.PAPER, n)) for n in names},
+        "all_tuned_params": {f: float(getattr(tuned, f)) for f in P.FIELDS},
+        "bounds": cfg["bounds"],
+    }
+    (out / BEST).write_text(json.dumps(summary, indent=1))
+    loss_curves(history, out / "loss_curves.png")
+    paper_vs_tuned(robot, tuned, out / "paper_vs_tuned.png", horizon=cfg["tune"]["horizon"])
+    return summary
+
+
+def load_best(out: pathlib.Path) -> dict[str, Any]:
+    path = pathlib.Path(out) / BEST
+    if not path.exists():
+        raise ValueError(f"{out} has no {BEST}: the run has not finished")
+    return json.loads(path.read_text())
+
+
+def loss_curves(history: list[dict[str, Any]], path: pathlib.Path) -> pathlib.Path:
+    from twmm_jax import plots
+
+    plt = plots.plt
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    starts = sorted({r["start"] for r in history})
+    method = history[0]["method"]
+    if method == "gradient":
+        for s in starts:
+            rs = [r for r in history if r["start"] == s]
+            a.plot([r["iteration"] for r in rs], [r["loss"] for r in rs], lw=1, label=f"start {s}" if s < 8 else None)
+        a.set_title("loss of each start")
+    else:
+        a.scatter([r["iteration"] for r in history], [r["loss"] for r in history], s=4)
+        a.set_title(f"loss of each {method} candidate")
+    a.set_xlabel("iteration")
+    a.set_ylabel("loss")
+    a.set_yscale("log")
+    by_rollouts: dict[int, float] = {}
+    for r in history:
+        by_rollouts[r["rollouts"]] = min(by_rollouts.get(r["rollouts"], np.inf), r["loss"])
+    xs = sorted(by_rollouts)
+    b.plot(xs, np.minimum.accumulate([by_rollouts[x] for x in xs]))
+    b.set_xlabel("rollouts")
+    b.set_ylabel("best loss so far")
+    b.set_yscale("log")
+    if method == "gradient":
+        a.legend(fontsize=7)
+    return plots._save(fig, path)
+
+
+def paper_vs_tuned(robot, tuned: P.Params, path: pathlib.Path, horizon: float = 0.0) -> pathlib.Path:
+    """Human force, body pitch, V and k on the paper's scenario, with the paper's gains and tuned
+    (its first `horizon` seconds if > 0: the horizon a run trained on)."""
+    import jax
+
+    from twmm_jax import human, plots, sim
+
+    sc = human.scenario("paper")
+    n = sim.n_steps_for(robot, sc) if horizon <= 0 else int(round(horizon / robot.dt))
+    rollout = jax.jit(sim.make_rollout(robot, max(10, n // 10 * 10), 10))
+    runs = {"paper gains": rollout(P.as_arrays(P.PAPER), sc), "tuned": rollout(P.as_arrays(tuned), sc)}
+    plt = plots.plt
+    fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
+    for label, tr in runs.items():
+        tr = jax.tree.map(np.asarray, tr)
+        style = "--" if label == "paper gains" else "-"
+        axes[0].plot(tr.t, np.linalg.norm(tr.f_hum[:, :2], axis=1), style, label=label)
+        axes[1].plot(tr.t, tr.q0, style)
+        axes[2].plot(tr.t, tr.manipulability, style)
+        axes[3].plot(tr.t, tr.k, style)
+    for ax, name in zip(axes, ("|F_hum| [N]", "q0 [rad]", "V [m]", "k")):
+        ax.set_ylabel(name)
+    axes[0].legend()
+    axes[-1].set_xlabel("t [s]")
+    return plots._save(fig, path)
+
+
+__all__ = ["BEST", "best_row", "finish", "load_best", "loss_curves", "paper_vs_tuned", "tuned_params"]
