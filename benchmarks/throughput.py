@@ -1,8 +1,12 @@
 """python -m benchmarks.throughput: closed-loop rollout throughput and gradient cost, one table.
 
-Each row names the device, batch, horizon, precision, mode and the command. Forward rows run the
-metrics-only batch path; gradient rows run the reverse-mode gradient of the loss over the tunable
-gains (vmapped over the batch), with checkpointed segments.
+Each row names the device, batch, horizon, precision, mode and the command. Modes:
+- forward: the closed loop (controller and human in the loop), metrics only, vmapped over a batch;
+- reverse / forward-ad: the gradient of the loss over the tunable gains, vmapped over the batch;
+- mjx-open-loop: mjx.step alone replaying a recorded control sequence (physics only);
+- c-rollout: mujoco.rollout on all CPU threads replaying the same sequence (native MuJoCo);
+- sweep / tune: end to end at their defaults (rows/s of `sweeps run`, iterations/s of the tuner).
+steps_per_s counts robot-steps (batch x horizon / run time, compilation excluded).
 """
 from __future__ import annotations
 
@@ -20,7 +24,10 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=float, default=None, help="seconds simulated (default: the whole scenario)")
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--precision", default="float32", choices=("float32", "float64"))
-    ap.add_argument("--out", default=None, help="write the table as JSON here")
+    ap.add_argument("--open-loop-batches", default="", help="batch sizes for the physics-only MJX and native rows")
+    ap.add_argument("--end-to-end", action="store_true", help="also time `sweeps run` and the tuner at their defaults")
+    ap.add_argument("--sweep-rows", type=int, default=16384)
+    ap.add_argument("--out", default=None, help="write the table as JSON here (and as Parquet beside it)")
     args = ap.parse_args(argv)
     command = "python -m benchmarks.throughput " + " ".join(argv if argv is not None else sys.argv[1:])
 
@@ -75,6 +82,10 @@ def main(argv=None) -> int:
                          peak_bytes=peak_memory(), command=command))
         print(json.dumps(rows[-1]), flush=True)
 
+    open_batches = [int(x) for x in args.open_loop_batches.split(",") if x]
+    if open_batches:
+        rows += _open_loop(robot, sc, n, open_batches, device_name, args.precision, command, peak_memory)
+
     names = tuple(f for f in P.FIELDS if f != "q0_weight")
     loss = G.make_loss(robot, n, names, decimation=10)
     for mode in [m for m in args.grad_modes.split(",") if m]:
@@ -83,20 +94,136 @@ def main(argv=None) -> int:
             pb = params_batch(b, seed=1)
             thetas = jnp.stack([getattr(pb, f) for f in names], axis=1)
             first, run = timed(grad_fn, thetas, pb, sc)
-            rows.append(dict(device=device_name, batch=b, horizon_steps=n, precision=args.precision, mode=mode,
+            rows.append(dict(device=device_name, batch=b, horizon_steps=n, precision=args.precision, mode=f"grad-{mode}",
                              compile_s=round(first - run, 2), run_s=round(run, 3), steps_per_s=b * n / run,
                              peak_bytes=peak_memory(), command=command))
             print(json.dumps(rows[-1]), flush=True)
 
-    print(f"{'device':<24}{'batch':>7}{'steps':>7}{'prec':>9}{'mode':>9}{'compile s':>11}{'run s':>9}{'steps/s':>14}{'peak GiB':>10}")
-    for r in rows:
-        peak = f"{r['peak_bytes'] / 2**30:.2f}" if r["peak_bytes"] else "-"
-        print(f"{r['device']:<24}{r['batch']:>7}{r['horizon_steps']:>7}{r['precision']:>9}{r['mode']:>9}"
-              f"{r['compile_s']:>11.1f}{r['run_s']:>9.2f}{r['steps_per_s']:>14.3g}{peak:>10}")
+    if args.end_to_end:
+        rows += _end_to_end(args, device_name, command)
+        for r in rows[-2:]:
+            print(json.dumps(r), flush=True)
+    print(format_table(rows))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)
+        import pandas as pd
+
+        pd.DataFrame(rows).to_parquet(args.out.rsplit(".", 1)[0] + ".parquet")
     return 0
+
+
+def format_table(rows) -> str:
+    """The rows as a fixed-width table (a missing figure is '-')."""
+    def f(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
+    lines = [f"{'device':<26}{'mode':>14}{'batch':>7}{'steps':>7}{'prec':>9}{'compile s':>11}{'run s':>9}"
+             f"{'steps/s':>12}{'peak GiB':>10}{'rows/s | it/s':>15}"]
+    for r in rows:
+        peak = r["peak_bytes"] / 2**30 if r.get("peak_bytes") else None
+        rate = r.get("rows_per_s") or r.get("iterations_per_s")
+        lines.append(f"{r['device']:<26}{r['mode']:>14}{r['batch']:>7}{f(r['horizon_steps'], 'd'):>7}{r['precision']:>9}"
+                     f"{f(r['compile_s'], '.1f'):>11}{f(r['run_s'], '.3f'):>9}{f(r['steps_per_s'], '.3g'):>12}"
+                     f"{f(peak, '.2f'):>10}{f(rate, '.3g'):>15}")
+    return "\n".join(lines)
+
+
+def _open_loop(robot, sc, n, batches, device_name, precision, command, peak_memory):
+    """Physics only: replay one closed-loop run's torques open loop, in MJX (vmapped) and in C."""
+    import os
+
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    import numpy as np
+    from mujoco import mjx
+    from mujoco import rollout as native
+
+    from twmm_jax import human, sim
+    from twmm_jax import robot as rb
+    from twmm_jax.control import params as P
+
+    rows = []
+    trace = jax.jit(sim.make_rollout(robot, n, 1))(P.as_arrays(P.PAPER), sc)
+    ctrl = np.asarray(trace.ctrl, float)  # (n, nu): the closed loop's torques, step by step
+    qpos0 = rb.rest_qpos(robot, payload_mass=human.OBJECT_WEIGHT / float(robot.geometry.gravity))
+    d0 = rb.mjx_data(robot, qpos0)
+    m = robot.mjx_model
+
+    def replay(d, u):
+        def step(d, u_t):
+            return mjx.step(m, d.replace(ctrl=u_t)), None
+        d, _ = jax.lax.scan(step, d, u)
+        return d.qpos
+
+    u = jnp.asarray(ctrl, d0.qpos.dtype)
+    fn = jax.jit(jax.vmap(replay, in_axes=(0, None)))
+    for b in batches:
+        db = jax.tree.map(lambda a: jnp.broadcast_to(a, (b, *jnp.shape(a))), d0)
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(db, u))
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(db, u))
+        run = time.perf_counter() - t0
+        rows.append(dict(device=device_name, batch=b, horizon_steps=n, precision=precision, mode="mjx-open-loop",
+                         compile_s=round(first - run, 2), run_s=round(run, 3), steps_per_s=b * n / run,
+                         peak_bytes=peak_memory(), command=command))
+        print(json.dumps(rows[-1]), flush=True)
+    mj = robot.mj_model
+    threads = os.cpu_count() or 1
+    datas = [mujoco.MjData(mj) for _ in range(threads)]
+    d = datas[0]
+    d.qpos[:] = qpos0
+    mujoco.mj_forward(mj, d)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.empty(mujoco.mj_stateSize(mj, spec))
+    mujoco.mj_getState(mj, d, state0, spec)
+    for b in batches:
+        t0 = time.perf_counter()
+        native.rollout(mj, datas, np.tile(state0, (b, 1)), np.broadcast_to(ctrl, (b, *ctrl.shape)).copy())
+        run = time.perf_counter() - t0
+        rows.append(dict(device=f"cpu:{threads} threads", batch=b, horizon_steps=n, precision="float64", mode="c-rollout",
+                         compile_s=0.0, run_s=round(run, 3), steps_per_s=b * n / run, peak_bytes=None, command=command))
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def _end_to_end(args, device_name, command):
+    """`sweeps run` on its default space (rows/s, warm compilation cache) and the tuner at its
+    device default (iterations/s after the first, compiling, iteration)."""
+    import tempfile
+
+    import pandas as pd
+
+    from sweeps import run as R
+    from sweeps import space as SP
+    from tune import optimize as O
+    from twmm_jax import precision
+
+    precision.enable_compilation_cache()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        space = SP.default_space(rows=args.sweep_rows)
+        if args.horizon is not None:
+            space = space._replace(horizon=args.horizon)
+        R.run(space, f"{tmp}/warm", chunk_size=args.sweep_rows, precision=args.precision, progress=False)
+        s = R.run(space, f"{tmp}/sweep", chunk_size=args.sweep_rows, precision=args.precision, progress=False)
+        rows.append(dict(device=device_name, batch=args.sweep_rows, horizon_steps=s["horizon_steps"], precision=args.precision,
+                         mode="sweep", compile_s=None, run_s=round(s["seconds"], 3), steps_per_s=s["rows_per_s"] * s["horizon_steps"],
+                         rows_per_s=s["rows_per_s"], peak_bytes=None, command=command))
+        argv = ["--out", f"{tmp}/tune", "--iterations", "4", "--no-evaluate", "--no-progress", "--precision", args.precision]
+        if args.horizon is not None:
+            argv += ["--horizon", str(args.horizon)]
+        O.main(argv)
+        h = pd.read_parquet(f"{tmp}/tune/history.parquet")
+        per_it = h.groupby("iteration")["iter_s"].first().iloc[1:].mean()
+        lam = int(h.groupby("iteration").size().iloc[0])
+        rows.append(dict(device=device_name, batch=int(h["rollouts"].iloc[0]), horizon_steps=None, precision=args.precision,
+                         mode="tune", compile_s=round(float(h["iter_s"].iloc[0] - per_it), 2), run_s=round(float(per_it), 3),
+                         steps_per_s=None, iterations_per_s=1.0 / per_it, starts=lam, peak_bytes=None, command=command))
+    return rows
 
 
 if __name__ == "__main__":
