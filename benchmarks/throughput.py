@@ -24,7 +24,8 @@ def main(argv=None) -> int:
     ap.add_argument("--horizon", type=float, default=None, help="seconds simulated (default: the whole scenario)")
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--precision", default="float32", choices=("float32", "float64"))
-    ap.add_argument("--open-loop-batches", default="", help="batch sizes for the physics-only MJX and native rows")
+    ap.add_argument("--open-loop-batches", default="", help="batch sizes for the physics-only MJX rows")
+    ap.add_argument("--native-batches", default=None, help="batch sizes for mujoco.rollout (default: --open-loop-batches)")
     ap.add_argument("--end-to-end", action="store_true", help="also time `sweeps run` and the tuner at their defaults")
     ap.add_argument("--sweep-rows", type=int, default=16384)
     ap.add_argument("--out", default=None, help="write the table as JSON here (and as Parquet beside it)")
@@ -84,7 +85,8 @@ def main(argv=None) -> int:
 
     open_batches = [int(x) for x in args.open_loop_batches.split(",") if x]
     if open_batches:
-        rows += _open_loop(robot, sc, n, open_batches, device_name, args.precision, command, peak_memory)
+        native = open_batches if args.native_batches is None else [int(x) for x in args.native_batches.split(",") if x]
+        rows += _open_loop(robot, sc, n, open_batches, native, device_name, args.precision, command, peak_memory)
 
     names = tuple(f for f in P.FIELDS if f != "q0_weight")
     loss = G.make_loss(robot, n, names, decimation=10)
@@ -129,7 +131,7 @@ def format_table(rows) -> str:
     return "\n".join(lines)
 
 
-def _open_loop(robot, sc, n, batches, device_name, precision, command, peak_memory):
+def _open_loop(robot, sc, n, batches, native_batches, device_name, precision, command, peak_memory):
     """Physics only: replay one closed-loop run's torques open loop, in MJX (vmapped) and in C."""
     import os
 
@@ -180,7 +182,7 @@ def _open_loop(robot, sc, n, batches, device_name, precision, command, peak_memo
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     state0 = np.empty(mujoco.mj_stateSize(mj, spec))
     mujoco.mj_getState(mj, d, state0, spec)
-    for b in batches:
+    for b in native_batches:
         t0 = time.perf_counter()
         native.rollout(mj, datas, np.tile(state0, (b, 1)), np.broadcast_to(ctrl, (b, *ctrl.shape)).copy())
         run = time.perf_counter() - t0
