@@ -7,9 +7,10 @@ import pytest
 
 from twmm_jax import batch as B
 from twmm_jax import grad as G
-from twmm_jax import human
 from twmm_jax.control import params as P
 from twmm_jax.precision import no_cache_writes
+
+from conftest import GRAD_BATCH, GRAD_NAMES, GRAD_STEPS
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -18,13 +19,13 @@ def _no_cache_writes():
     with no_cache_writes():
         yield
 
-N_STEPS = 400
+N_STEPS = GRAD_STEPS
 METRIC_TOL = 1e-9  # float64: the same arithmetic, batched or not
 
 
 @pytest.fixture(scope="session")
-def scenario():
-    return human.transport(distance=0.3, speed=0.3, t_rest=0.05, t_ramp=0.3, t_hold=0.2)
+def scenario(grad_scenario):
+    return grad_scenario
 
 
 @pytest.fixture(scope="session")
@@ -53,12 +54,12 @@ def test_batch_of_8_equals_unbatched(evaluate, scenario):
         np.testing.assert_allclose(out.loss[i], np.asarray(ref.loss), atol=METRIC_TOL)
 
 
-def test_failing_items_are_flagged_and_leave_the_others_unchanged(robot, scenario):
+def test_failing_items_are_flagged_and_leave_the_others_unchanged(robot, scenario, batched_gradient):
     healthy = _batch(2, seed=1)
     failing = [P.TABLE_IV, P.PAPER._replace(config_kp=3e5)]  # K_p^phi too large: thrown over at k's switch
-    names = ("wheel_kp", "wheel_kv", "v_a", "imp_k")
-    loss = G.make_loss(robot, N_STEPS, names, decimation=10)
-    grad_fn = jax.jit(jax.vmap(G.make_gradient(loss, "reverse"), in_axes=(0, 0, None)))
+    assert len(healthy + failing) == GRAD_BATCH
+    names = GRAD_NAMES
+    _, grad_fn = batched_gradient
     evaluate = jax.jit(jax.vmap(B.make_evaluate(robot, N_STEPS, 10), in_axes=(0, None)))
 
     def run(items):

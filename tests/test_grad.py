@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from twmm_jax import grad as G
-from twmm_jax import human
 from twmm_jax.control import params as P
 from twmm_jax.precision import no_cache_writes
+
+from conftest import GRAD_BATCH, GRAD_NAMES
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -17,12 +18,12 @@ def _no_cache_writes():
     with no_cache_writes():
         yield
 
-N_STEPS = 400  # 0.4 s: the human starts pulling at 0.05 s, so every gain already matters
 REL_TOL = 0.05  # the acceptance: 5% relative ...
 FLOOR = 1e-4  # ... unless |theta dL/dtheta| is below FLOOR x the largest (a near-zero sensitivity)
 FD_REL_STEP = 1e-5
 MODES_REL_TOL = 1e-6
 NAMES = tuple(n for n in P.FIELDS if n != "q0_weight")
+assert NAMES == GRAD_NAMES
 POINTS = {
     "paper": P.PAPER,
     "softer": P.PAPER._replace(wheel_kp=600.0, wheel_kv=45.0, imp_k=150.0, alpha=120.0, v_a=0.1, g_dob=40.0),
@@ -31,30 +32,38 @@ POINTS = {
 
 
 @pytest.fixture(scope="session")
-def scenario():
-    return human.transport(distance=0.3, speed=0.3, t_rest=0.05, t_ramp=0.3, t_hold=0.2)
+def scenario(grad_scenario):
+    return grad_scenario
 
 
 @pytest.fixture(scope="session")
-def loss_and_grad(robot):
-    loss = G.make_loss(robot, N_STEPS, NAMES, decimation=10)
-    return jax.jit(loss), jax.jit(G.make_gradient(loss, "reverse"))
+def gradients_at_points(batched_gradient, scenario):
+    """The default (reverse) gradient at every point, in one batched call (a filler pads the batch)."""
+    _, gradient = batched_gradient
+    items = list(POINTS.values())
+    items += [P.PAPER] * (GRAD_BATCH - len(items))
+    bases = P.stack(items)
+    thetas = jnp.stack([G.values_of(P.as_arrays(p), NAMES) for p in items])
+    g = gradient(thetas, bases, scenario)
+    return {name: (np.asarray(g.grad[i]), bool(g.finite[i])) for i, name in enumerate(POINTS)}
+
+
+@pytest.fixture(scope="session")
+def batched_loss(batched_gradient):
+    loss, _ = batched_gradient
+    return jax.jit(jax.vmap(loss, in_axes=(0, None, None)))
 
 
 @pytest.mark.parametrize("point", list(POINTS))
-def test_default_mode_matches_central_differences(loss_and_grad, scenario, point):
-    loss, gradient = loss_and_grad
+def test_default_mode_matches_central_differences(gradients_at_points, batched_loss, scenario, point):
     base = P.as_arrays(POINTS[point])
     theta = G.values_of(base, NAMES)
-    g = gradient(theta, base, scenario)
-    assert bool(g.finite)
-    fd = []
-    for i in range(len(NAMES)):
-        h = FD_REL_STEP * abs(float(theta[i]))
-        e = jnp.zeros_like(theta).at[i].set(h)
-        fd.append((float(loss(theta + e, base, scenario)) - float(loss(theta - e, base, scenario))) / (2 * h))
-    fd = np.array(fd)
-    ad = np.asarray(g.grad)
+    ad, finite = gradients_at_points[point]
+    assert finite
+    h = FD_REL_STEP * jnp.abs(theta)
+    eye = jnp.diag(h)
+    values = np.asarray(batched_loss(jnp.concatenate([theta + eye, theta - eye]), base, scenario))
+    fd = (values[: len(NAMES)] - values[len(NAMES):]) / (2 * np.asarray(h))
     sens_fd, sens_ad = np.asarray(theta) * fd, np.asarray(theta) * ad  # dL / dlog(theta)
     floor = FLOOR * np.max(np.abs(sens_fd))
     for name, a, f in zip(NAMES, sens_ad, sens_fd):

@@ -1,6 +1,5 @@
 """control/observers.py: the DOB rejects a disturbance; the RTOB estimates a known force (C engine)."""
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest

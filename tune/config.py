@@ -70,7 +70,7 @@ TUNE_DEFAULTS: dict[str, Any] = {
     "start_spread": 0.3, "seed": 0, "horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0,
 }
 # What a 2-core CPU finishes in about 15 minutes (compilation included); a GPU takes the full size.
-CPU_SIZE = {"tune": {"iterations": 12, "starts": 2}, "scenarios": {"names": ["short"], "n_random": 0},
+CPU_SIZE = {"tune": {"iterations": 8, "starts": 1}, "scenarios": {"names": ["short"], "n_random": 0},
             "evaluate": {"names": ["short"], "n_random": 2}}
 GPU_SIZE = {"tune": {"iterations": 60, "starts": 8}, "scenarios": {"names": ["paper"], "n_random": 15},
             "evaluate": {"names": ["paper", "stop_and_go", "turn", "slow", "fast"], "n_random": 8}}

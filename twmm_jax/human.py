@@ -112,8 +112,8 @@ SCENARIOS = {
     "turn": _turn,
     "slow": lambda: transport(distance=0.8, speed=0.15, t_ramp=1.5),
     "fast": lambda: transport(distance=1.5, speed=0.5, t_ramp=1.0),
-    # the paper's task in 4.5 s (a CPU-sized tuning run): 0.45 m at 0.3 m/s, then a 2 s hold
-    "short": lambda: transport(distance=0.45, speed=0.3, t_rest=0.5, t_ramp=0.5, t_hold=2.0),
+    # the paper's task in 3 s (a CPU-sized tuning run): 0.3 m at 0.3 m/s, then a 1.3 s hold
+    "short": lambda: transport(distance=0.3, speed=0.3, t_rest=0.3, t_ramp=0.4, t_hold=1.3),
 }
 
 
