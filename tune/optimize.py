@@ -148,7 +148,9 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     from twmm_jax import precision
 
     precision.set_precision(t["precision"])
-    if os.environ.get("TWMM_JAX_NO_CACHE") != "1":  # a warm cache turns minutes of compilation into seconds
+    # XLA:CPU can abort the process writing the gradient step to the persistent cache (seen in CI):
+    # the tuner compiles without cache writes (precision.no_cache_writes), reads still happen
+    if os.environ.get("TWMM_JAX_NO_CACHE") != "1":
         precision.enable_compilation_cache()
     import jax
     import numpy as np
@@ -183,7 +185,8 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     stop_at = total if args.stop_after is None else min(total, args.stop_after)
     while state["iteration"] < stop_at:
         t0 = time.perf_counter()
-        search, z, loss, aux, gnorm, finite = opt.advance(state["search"])
+        with precision.no_cache_writes():
+            search, z, loss, aux, gnorm, finite = opt.advance(state["search"])
         dt = time.perf_counter() - t0
         i = state["iteration"]
         rollouts = (i + 1) * lam * n_sc
