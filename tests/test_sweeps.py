@@ -162,7 +162,8 @@ def _wait_for_parts(out, n, proc, timeout=600):
     t0 = time.time()
     while len(dataset.parts(out)) < n:
         assert proc.poll() is None, proc.communicate()
-        assert time.time() - t0 < timeout
+        if time.time() - t0 > timeout:  # a hang guard, not a speed check
+            pytest.fail("no part file appeared: the subprocess hangs")
         time.sleep(0.05)
 
 

@@ -73,7 +73,8 @@ def _wait_for_iterations(out, n, proc, timeout=900):
                     return
         except (OSError, EOFError, pickle.UnpicklingError):
             pass
-        assert time.time() - t0 < timeout
+        if time.time() - t0 > timeout:  # a hang guard, not a speed check
+            pytest.fail("no checkpoint reached the iterations waited for: the subprocess hangs")
         time.sleep(0.05)
 
 
