@@ -1,11 +1,13 @@
-"""Test-suite set-up: float64 for checks and JAX's persistent compilation cache (outside the repo)."""
+"""Test-suite set-up: float64 for checks, and JAX's persistent compilation cache (outside the repo)
+read but never written by this long-lived process (see precision.enable_compilation_cache); the CLIs
+the tests start as subprocesses write it, as a user's runs do."""
 import pytest
 
 from twmm_jax import precision
 from twmm_jax.control import params as P
 
 precision.set_precision("float64")
-precision.enable_compilation_cache()
+precision.enable_compilation_cache(writes=False)
 
 
 @pytest.fixture(scope="session")
@@ -35,7 +37,6 @@ def batched_gradient(robot):
     import jax
 
     from twmm_jax import grad as G
-    from twmm_jax.precision import no_cache_writes
 
     loss = G.make_loss(robot, GRAD_STEPS, GRAD_NAMES, decimation=10)
     fn = jax.jit(jax.vmap(G.make_gradient(loss, "reverse"), in_axes=(0, 0, None)))
@@ -43,7 +44,6 @@ def batched_gradient(robot):
     def gradient(thetas, bases, sc):
         if thetas.shape[0] != GRAD_BATCH:
             raise ValueError(f"batched_gradient takes {GRAD_BATCH} items, got {thetas.shape[0]}")
-        with no_cache_writes():  # see precision.no_cache_writes
-            return fn(thetas, bases, sc)
+        return fn(thetas, bases, sc)
 
     return loss, gradient

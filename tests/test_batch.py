@@ -8,16 +8,9 @@ import pytest
 from twmm_jax import batch as B
 from twmm_jax import grad as G
 from twmm_jax.control import params as P
-from twmm_jax.precision import no_cache_writes
 
 from conftest import GRAD_BATCH, GRAD_NAMES, GRAD_STEPS
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _no_cache_writes():
-    """Gradient programs are compiled without a cache write (see precision.no_cache_writes)."""
-    with no_cache_writes():
-        yield
 
 N_STEPS = GRAD_STEPS
 METRIC_TOL = 1e-9  # float64: the same arithmetic, batched or not

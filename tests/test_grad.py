@@ -7,16 +7,9 @@ import pytest
 
 from twmm_jax import grad as G
 from twmm_jax.control import params as P
-from twmm_jax.precision import no_cache_writes
 
 from conftest import GRAD_BATCH, GRAD_NAMES
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _no_cache_writes():
-    """Gradient programs are compiled without a cache write (see precision.no_cache_writes)."""
-    with no_cache_writes():
-        yield
 
 REL_TOL = 0.05  # the acceptance: 5% relative ...
 FLOOR = 1e-4  # ... unless |theta dL/dtheta| is below FLOOR x the largest (a near-zero sensitivity)

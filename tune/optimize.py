@@ -13,6 +13,7 @@ paper_vs_tuned.png and the held-out evaluation (tune.evaluate).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
@@ -148,8 +149,6 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     from twmm_jax import precision
 
     precision.set_precision(t["precision"])
-    # XLA:CPU can abort the process writing the gradient step to the persistent cache (seen in CI):
-    # the tuner compiles without cache writes (precision.no_cache_writes), reads still happen
     if os.environ.get("TWMM_JAX_NO_CACHE") != "1":
         precision.enable_compilation_cache()
     import jax
@@ -162,6 +161,9 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     from twmm_jax import devices as D
     from twmm_jax import robot as rb
 
+    # XLA:CPU has aborted processes writing gradient programs to the persistent cache (see
+    # precision.no_cache_writes): on the CPU the search step is compiled without a write
+    step_guard = precision.no_cache_writes if jax.default_backend() == "cpu" else contextlib.nullcontext
     devs = D.local_devices(args.devices)
     robot = rb.load()
     problem = PR.build(cfg, robot)
@@ -185,7 +187,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     stop_at = total if args.stop_after is None else min(total, args.stop_after)
     while state["iteration"] < stop_at:
         t0 = time.perf_counter()
-        with precision.no_cache_writes():
+        with step_guard():
             search, z, loss, aux, gnorm, finite = opt.advance(state["search"])
         dt = time.perf_counter() - t0
         i = state["iteration"]

@@ -1,0 +1,39 @@
+"""precision.py: the x64 switch, and the read-only persistent compilation cache of this process."""
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from twmm_jax import precision
+
+
+def test_read_only_cache_stays_read_only():
+    # conftest asked for writes=False; a CLI's main() run in-process asks again with the default
+    path = precision.enable_compilation_cache()
+    assert jax.config.jax_compilation_cache_dir == str(path)
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == float("inf")
+
+
+def test_writes_false_is_for_good(tmp_path):
+    # a fresh process: writes on by default, off after writes=False, and still off when asked again
+    code = ("import jax; from twmm_jax import precision as p; t = lambda: jax.config.jax_persistent_cache_min_compile_time_secs; "
+            f"p.enable_compilation_cache({str(tmp_path)!r}); a = t(); p.enable_compilation_cache(writes=False); b = t(); "
+            "p.enable_compilation_cache(); print(a, b, t())")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[-1].split() == ["1.0", "inf", "inf"]  # (mjx may print import notes first)
+
+
+def test_no_cache_writes_restores_the_threshold():
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    with precision.no_cache_writes():
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == float("inf")
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == before
+
+
+def test_set_precision():
+    assert jnp.zeros(1).dtype == jnp.float64  # conftest's float64
+    with pytest.raises(ValueError, match="'float16'"):
+        precision.set_precision("float16")
