@@ -75,10 +75,4 @@ def theta_of(problem: Problem, z: np.ndarray) -> np.ndarray:
     return np.asarray(T.to_params(jnp.asarray(z), jnp.asarray(problem.low), jnp.asarray(problem.high)))
 
 
-def params_of(problem: Problem, theta: np.ndarray) -> P.Params:
-    """The base Params with the tuned fields set to theta (floats)."""
-    return C.BASES["paper"]._replace(**{f: float(getattr(problem.base, f)) for f in P.FIELDS})._replace(
-        **{n: float(v) for n, v in zip(problem.names, theta)})
-
-
-__all__ = ["AUX", "Problem", "build", "n_steps_for", "params_of", "theta_of"]
+__all__ = ["AUX", "Problem", "build", "n_steps_for", "theta_of"]
