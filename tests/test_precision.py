@@ -26,13 +26,6 @@ def test_writes_false_is_for_good(tmp_path):
     assert r.stdout.splitlines()[-1].split() == ["1.0", "inf", "inf"]  # (mjx may print import notes first)
 
 
-def test_no_cache_writes_restores_the_threshold():
-    before = jax.config.jax_persistent_cache_min_compile_time_secs
-    with precision.no_cache_writes():
-        assert jax.config.jax_persistent_cache_min_compile_time_secs == float("inf")
-    assert jax.config.jax_persistent_cache_min_compile_time_secs == before
-
-
 def test_set_precision():
     assert jnp.zeros(1).dtype == jnp.float64  # conftest's float64
     with pytest.raises(ValueError, match="'float16'"):

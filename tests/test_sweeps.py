@@ -54,8 +54,13 @@ def reference(tmp_path_factory):
 
 def _cli(args, env_extra=None, **kw):
     env = {**os.environ, **(env_extra or {})}
+    # SIGINT as at a terminal, even where this suite runs with it ignored (a shell's background job)
     return subprocess.Popen([sys.executable, "-m", "sweeps", *args], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint, **kw)
+
+
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 # ---- spaces ---------------------------------------------------------------------------------

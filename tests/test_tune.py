@@ -24,10 +24,20 @@ COMMON = ["--horizon", "0.1", "--iterations", str(ITERATIONS), "--starts", str(S
           "--scenarios.n_random", "1", "--evaluate.n_random", "1", "--no-progress"]
 
 
+TUNE = [sys.executable, "-m", "tune.optimize"]
+
+
+def _tune(args, timeout=1800):
+    """The CLI in a fresh process: it writes the compilation cache (this process only reads it), so
+    the runs after the first one here skip compiling the gradient step."""
+    return subprocess.run([*TUNE, *args], capture_output=True, text=True, timeout=timeout, env=os.environ)
+
+
 @pytest.fixture(scope="session")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune") / "full"
-    assert O.main([*COMMON, "--out", str(out), "--no-evaluate"]) == 0
+    r = _tune([*COMMON, "--out", str(out), "--no-evaluate"])
+    assert r.returncode == 0, r.stderr
     return out
 
 
@@ -80,16 +90,14 @@ def _wait_for_iterations(out, n, proc, timeout=900):
 
 def test_sigkill_then_resume_equals_the_uninterrupted_run(uninterrupted, tmp_path):
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "tune.optimize"]
-    proc = subprocess.Popen([*cmd, *COMMON, "--out", str(out), "--no-evaluate"], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([*TUNE, *COMMON, "--out", str(out), "--no-evaluate"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=os.environ)
     _wait_for_iterations(out, 2, proc)
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=60)
     done = CK.load(out)["iteration"]
     assert 2 <= done < ITERATIONS, "the kill must land mid-run"
-    again = subprocess.run([*cmd, "--resume", str(out), "--no-evaluate", "--no-progress"], capture_output=True,
-                           text=True, timeout=900)
+    again = _tune(["--resume", str(out), "--no-evaluate", "--no-progress"], timeout=900)
     assert again.returncode == 0, again.stderr
     h, ref = _history(out), _history(uninterrupted)
     assert list(zip(h.iteration, h.start)) == list(zip(ref.iteration, ref.start))  # each iteration exactly once
@@ -101,7 +109,8 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(uninterrupted, tmp_pat
 @pytest.mark.parametrize("method", ["cmaes", "random"])
 def test_black_box_baselines_spend_the_same_rollout_budget(tmp_path, method):
     out = tmp_path / method
-    assert O.main([*COMMON, "--method", method, "--iterations", "6", "--out", str(out), "--no-evaluate"]) == 0
+    r = _tune([*COMMON, "--method", method, "--iterations", "6", "--out", str(out), "--no-evaluate"])
+    assert r.returncode == 0, r.stderr
     h = _history(out)
     budget = 6 * STARTS * 2  # the gradient run's: iterations x starts x scenarios
     lam = h.groupby("iteration").size().iloc[0]

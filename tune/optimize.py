@@ -13,7 +13,6 @@ paper_vs_tuned.png and the held-out evaluation (tune.evaluate).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import pathlib
@@ -161,9 +160,6 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     from twmm_jax import devices as D
     from twmm_jax import robot as rb
 
-    # XLA:CPU has aborted processes writing gradient programs to the persistent cache (see
-    # precision.no_cache_writes): on the CPU the search step is compiled without a write
-    step_guard = precision.no_cache_writes if jax.default_backend() == "cpu" else contextlib.nullcontext
     devs = D.local_devices(args.devices)
     robot = rb.load()
     problem = PR.build(cfg, robot)
@@ -187,8 +183,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     stop_at = total if args.stop_after is None else min(total, args.stop_after)
     while state["iteration"] < stop_at:
         t0 = time.perf_counter()
-        with step_guard():
-            search, z, loss, aux, gnorm, finite = opt.advance(state["search"])
+        search, z, loss, aux, gnorm, finite = opt.advance(state["search"])
         dt = time.perf_counter() - t0
         i = state["iteration"]
         rollouts = (i + 1) * lam * n_sc

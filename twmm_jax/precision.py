@@ -1,7 +1,6 @@
 """The one place where JAX's precision and compilation cache are set."""
 from __future__ import annotations
 
-import contextlib
 import os
 import pathlib
 
@@ -27,8 +26,9 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, writes: bool
     `writes=False` makes this process read the cache without ever writing to it, for good: later calls
     (a CLI's main() run inside the same process) keep it so. The test suite does this. On the CPU,
     jaxlib 0.10.2's XLA has killed long-lived processes that had compiled many programs while it
-    serialised one more into the cache (SIGABRT and SIGSEGV in `put_executable_and_time`, seen in CI
-    late in the test suite; the same programs are written without trouble by a fresh process).
+    serialised one more into the cache (SIGABRT and SIGSEGV in `put_executable_and_time`, three times,
+    late in the test suite: gradients and a forward rollout), while fresh processes (the CLIs) write
+    the same programs, gradients included, without trouble.
     """
     global _read_only
     _read_only = _read_only or not writes
@@ -38,20 +38,3 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, writes: bool
     jax.config.update(_MIN_COMPILE_TIME, float("inf") if _read_only else 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return cache
-
-
-@contextlib.contextmanager
-def no_cache_writes():
-    """Compile without writing to the persistent cache inside this block (reads still happen).
-
-    On the CPU, jaxlib 0.10.2's XLA has aborted the whole process (no Python exception) while
-    serialising executables of gradients through mjx.step into the cache (a vmapped reverse-mode
-    gradient, the forward-mode one, the tuner's step); compiling them without a cache write works.
-    JAX reads the minimum compile time at every write, so raising it skips the write.
-    """
-    old = getattr(jax.config, _MIN_COMPILE_TIME)
-    jax.config.update(_MIN_COMPILE_TIME, float("inf"))
-    try:
-        yield
-    finally:
-        jax.config.update(_MIN_COMPILE_TIME, old)
