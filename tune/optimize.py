@@ -148,7 +148,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     from twmm_jax import precision
 
     precision.set_precision(t["precision"])
-    if os.environ.get("TWMM_JAX_NO_CACHE") != "1":
+    if os.environ.get("TWMM_JAX_NO_CACHE") != "1":  # a warm cache turns minutes of compilation into seconds
         precision.enable_compilation_cache()
     import jax
     import numpy as np
