@@ -1,5 +1,18 @@
 """Metrics of a rollout's Trace (the human's burden, the robot's stability, the configuration
-reached, tracking) and one scalar loss, smooth where a gradient must pass."""
+reached, tracking) and one scalar loss, smooth where a gradient must pass.
+
+Stability is not the lean. With the arm out and the object held, the body balances at about
+-0.48 rad at rest and -0.9 rad while the platform follows the human: no gain removes that lean,
+it is where the balance is. What a controls researcher calls stability is measured instead:
+
+- balance deviation, q0 - q0_cmd: how far the pendulum is from the pitch that balances it (for
+  the acceleration the following law asks for), eq. (38)'s error; 0 for a robot standing still
+  in balance, however far it leans;
+- pitch rate, q0': how hard the body is swinging;
+- fall margin, FALL_PITCH - max |q0|: how close it came to the fall condition.
+
+The lean (|q0| from upright) is still reported (lean_rms, lean_max).
+"""
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -9,6 +22,9 @@ import jax.numpy as jnp
 
 from twmm_jax.sim import FALL_PITCH, Trace
 
+SETTLED_RATE = 0.02  # rad/s (about 1 deg/s): the heading has settled once |phi'| stays below this
+STOPPED_EPS = 1e-6  # m: the desired point has stopped once it moves less than this to its end
+
 
 class Metrics(NamedTuple):
     """Scalar summaries of one rollout (each a 0-d array; batched under vmap)."""
@@ -16,29 +32,37 @@ class Metrics(NamedTuple):
     force_rms: jax.Array  # RMS |F_hum| (horizontal), N: the human's burden
     force_peak: jax.Array  # max |F_hum|, N
     human_work: jax.Array  # integral of |F_hum . v_obj| dt, J
-    pitch_rms: jax.Array  # RMS |q0|, rad
-    pitch_max: jax.Array  # max |q0|, rad
+    balance_rms: jax.Array  # RMS (q0 - q0_cmd), rad: deviation from balance
+    balance_max: jax.Array  # max |q0 - q0_cmd|, rad
     pitch_rate_rms: jax.Array  # RMS q0', rad/s
+    fall_margin: jax.Array  # FALL_PITCH - max |q0|, rad (<= 0 once fallen)
+    lean_rms: jax.Array  # RMS |q0| from upright, rad (mostly the load's lean: reported, not a stability)
+    lean_max: jax.Array  # max |q0|, rad
     fell: jax.Array  # 1.0 if the robot fell or diverged, else 0.0
     diverged: jax.Array  # 1.0 if the simulation produced a NaN or inf (then fell is 1.0 too)
     v_end: jax.Array  # V (33) at the end of the hold
     v_moving: jax.Array  # the largest V while the object moved faster than v_a (k > 0)
+    v_ratio: jax.Array  # v_end / v_moving: < 1 where the platform reconfigured after the stop
     phi_change: jax.Array  # heading at the end less the heading at the start, rad
+    settle_time: jax.Array  # s from the stop until |phi'| < SETTLED_RATE for good (inf: still turning)
     tracking_rms: jax.Array  # RMS distance of the object from the human's desired point, m
 
 
-class LossWeights(NamedTuple):
-    """Weights and scales of the scalar loss (each term is dimensionless: a value over its scale)."""
+def stop_time(trace: Trace) -> jax.Array:
+    """When the human's desired point stopped for good (the trace's first time if it never moved)."""
+    moved = jnp.linalg.norm(trace.obj_des - trace.obj_des[-1], axis=1) > STOPPED_EPS
+    last = jnp.max(jnp.where(moved, jnp.arange(moved.shape[0]), -1))
+    return trace.t[jnp.clip(last + 1, 0, moved.shape[0] - 1)]
 
-    burden: float = 1.0  # on force_rms / force_scale
-    stability: float = 1.0  # on pitch_rms / pitch_scale
-    configuration: float = 1.0  # on v_end / v_moving: reconfigure after the stop
-    fall: float = 10.0  # on the smooth excess of |q0| over the fall margin
-    force_scale: float = 5.0  # N
-    pitch_scale: float = 0.5  # rad
-    fall_margin: float = 0.8 * FALL_PITCH  # rad: the pitch penalty starts here
-    fall_softness: float = 0.05  # rad
-    v_softness: float = 0.002  # m: resolution of the smooth maximum of V (the moving value)
+
+def settle_time(trace: Trace) -> jax.Array:
+    """Seconds from the stop until the heading rate stays below SETTLED_RATE; inf if it never does."""
+    t_stop = stop_time(trace)
+    turning = (jnp.abs(trace.phi_dot) >= SETTLED_RATE) & (trace.t >= t_stop)
+    last = jnp.max(jnp.where(turning, jnp.arange(turning.shape[0]), -1))
+    n = turning.shape[0]
+    settled_at = jnp.where(last < 0, t_stop, trace.t[jnp.clip(last + 1, 0, n - 1)])
+    return jnp.where(last == n - 1, jnp.inf, settled_at - t_stop)
 
 
 def metrics(trace: Trace, dt: float) -> Metrics:
@@ -47,42 +71,73 @@ def metrics(trace: Trace, dt: float) -> Metrics:
     f_norm2 = jnp.sum(f * f, axis=1)
     f_norm = _safe_sqrt(f_norm2)
     q0 = trace.q0
+    dev = q0 - trace.q0_cmd
     moving = trace.k > 0.0
+    v_moving = jnp.max(jnp.where(moving, trace.manipulability, 0.0))
+    lean_max = jnp.max(jnp.abs(q0))
     return Metrics(
         force_rms=_safe_sqrt(jnp.mean(f_norm2)),
         force_peak=jnp.max(f_norm),
         human_work=jnp.sum(jnp.abs(jnp.sum(trace.f_hum * trace.obj_vel, axis=1))) * dt,
-        pitch_rms=_safe_sqrt(jnp.mean(q0 * q0)),
-        pitch_max=jnp.max(jnp.abs(q0)),
+        balance_rms=_safe_sqrt(jnp.mean(dev * dev)),
+        balance_max=jnp.max(jnp.abs(dev)),
         pitch_rate_rms=_safe_sqrt(jnp.mean(trace.q0_dot**2)),
+        fall_margin=FALL_PITCH - lean_max,
+        lean_rms=_safe_sqrt(jnp.mean(q0 * q0)),
+        lean_max=lean_max,
         fell=trace.fallen[-1].astype(q0.dtype),
         diverged=trace.diverged[-1].astype(q0.dtype),
         v_end=trace.manipulability[-1],
-        v_moving=jnp.max(jnp.where(moving, trace.manipulability, 0.0)),
+        v_moving=v_moving,
+        v_ratio=trace.manipulability[-1] / jnp.where(v_moving > 0, v_moving, jnp.inf),
         phi_change=trace.phi[-1] - trace.phi[0],
+        settle_time=settle_time(trace),
         tracking_rms=_safe_sqrt(jnp.mean(jnp.sum((trace.obj_pos[:, :2] - trace.obj_des) ** 2, axis=1))),
     )
+
+
+class LossWeights(NamedTuple):
+    """Weights and scales of the scalar loss (each term is dimensionless: a value over its scale)."""
+
+    burden: float = 1.0  # on force_rms / force_scale
+    peak: float = 0.5  # on a smooth maximum of |F_hum| / peak_scale (the spikes RMS hides)
+    stability: float = 1.0  # on RMS(q0 - q0_cmd) / balance_scale + RMS(q0') / rate_scale
+    configuration: float = 1.0  # on v_end / v_moving: reconfigure after the stop
+    fall: float = 10.0  # on the smooth excess of |q0| over the fall margin, and the fall flag
+    force_scale: float = 5.0  # N
+    peak_scale: float = 20.0  # N
+    peak_softness: float = 1.0  # N: resolution of the smooth maximum of |F_hum|
+    balance_scale: float = 0.05  # rad (3 deg off balance)
+    rate_scale: float = 0.5  # rad/s
+    fall_margin: float = 0.8 * FALL_PITCH  # rad: the pitch penalty starts here
+    fall_softness: float = 0.05  # rad
+    v_softness: float = 0.002  # m: resolution of the smooth maximum of V (the moving value)
 
 
 def loss_terms(trace: Trace, weights: LossWeights = LossWeights()) -> dict[str, jax.Array]:
     """The loss's terms, each smooth in the trace (no hard max where a gradient must pass)."""
     f = trace.f_hum[:, :2]
-    burden = _safe_sqrt(jnp.mean(jnp.sum(f * f, axis=1))) / weights.force_scale
-    stability = _safe_sqrt(jnp.mean(trace.q0**2)) / weights.pitch_scale
+    f2 = jnp.sum(f * f, axis=1)
+    burden = _safe_sqrt(jnp.mean(f2)) / weights.force_scale
+    peak = _smooth_max(_safe_sqrt(f2), 1.0 / weights.peak_softness) / weights.peak_scale
+    dev = trace.q0 - trace.q0_cmd
+    stability = (_safe_sqrt(jnp.mean(dev * dev)) / weights.balance_scale
+                 + _safe_sqrt(jnp.mean(trace.q0_dot**2)) / weights.rate_scale)
     v_ref = _smooth_max(trace.manipulability, 1.0 / weights.v_softness)
     configuration = trace.manipulability[-1] / v_ref
     excess = jax.nn.softplus((jnp.abs(trace.q0) - weights.fall_margin) / weights.fall_softness)
     fall = jnp.mean(excess) + trace.fallen[-1].astype(trace.q0.dtype)  # the flag: a constant penalty
-    return {"burden": burden, "stability": stability, "configuration": configuration, "fall": fall}
+    return {"burden": burden, "peak": peak, "stability": stability, "configuration": configuration, "fall": fall}
+
+
+def combine(terms: dict[str, jax.Array], weights: LossWeights = LossWeights()) -> jax.Array:
+    """The weighted sum of loss_terms' terms."""
+    return sum(getattr(weights, name) * value for name, value in terms.items())
 
 
 def loss(trace: Trace, weights: LossWeights = LossWeights()) -> jax.Array:
     """The scalar loss: weighted burden + stability + configuration + fall terms."""
-    t = loss_terms(trace, weights)
-    return (
-        weights.burden * t["burden"] + weights.stability * t["stability"]
-        + weights.configuration * t["configuration"] + weights.fall * t["fall"]
-    )
+    return combine(loss_terms(trace, weights), weights)
 
 
 def _safe_sqrt(x: jax.Array) -> jax.Array:
@@ -96,4 +151,4 @@ def _smooth_max(x: jax.Array, sharpness: jax.Array) -> jax.Array:
     return jax.nn.logsumexp(sharpness * x) / sharpness
 
 
-__all__ = ["LossWeights", "Metrics", "loss", "loss_terms", "metrics"]
+__all__ = ["LossWeights", "Metrics", "SETTLED_RATE", "combine", "loss", "loss_terms", "metrics", "settle_time", "stop_time"]

@@ -4,6 +4,13 @@ A scenario is data: knots of the object's desired velocity in Sigma_W (piecewise
 so the desired position is its exact integral), the human's impedance per axis, and the object's
 weight. The human applies F_hum = M (x_d'' - x'') + D (x_d' - x') + K (x_d - x) at the handled
 point (the end-effector), plus the object's weight.
+
+The human also "keeps the posture of the handling object as he/she wants" (Section III-B-3, the
+assumption behind eq. 34): a rotational impedance holds the object's direction in the horizontal
+plane (the yaw of link 5) at its start, tau = K_yaw (psi_0 - psi) - D_yaw psi'. Without it the
+human holds only a point, the robot pivots about the hand without changing q5, and the
+configuration control of eq. (34) turns the platform for ever. The paper gives no numbers:
+K_yaw = 10 N m/rad and D_yaw = 1 N m s/rad (a firm grip on a handle) are this project's choice.
 """
 from __future__ import annotations
 
@@ -18,6 +25,14 @@ TSUJI_M = (1.18, 1.08)
 TSUJI_D = (29.09, 6.45)
 TSUJI_K = (474.26, 58.52)
 OBJECT_WEIGHT = 9.8  # N, downward at the end-effector (Section IV)
+# The paper's walk is along W X; the partner here walks 0.1 rad (6 deg) off the robot's heading, so
+# that the stop leaves the platform a little off the easy-to-move configuration and the
+# reconfiguration of eq. (34) starts the same way on every engine and precision. Walking exactly
+# along the heading, the aligned configuration is an unstable equilibrium for k = -1 (V at its
+# maximum) that only rounding errors leave, in an arbitrary direction and at an arbitrary time.
+PAPER_HEADING = 0.1  # rad
+HUMAN_YAW_K = 10.0  # N m/rad: the human's hold on the object's direction (not in the paper)
+HUMAN_YAW_D = 1.0  # N m s/rad
 
 
 class Scenario(NamedTuple):
@@ -29,6 +44,8 @@ class Scenario(NamedTuple):
     human_d: jax.Array  # (2,) D, N s/m
     human_k: jax.Array  # (2,) K, N/m
     object_weight: jax.Array  # N
+    yaw_k: jax.Array  # N m/rad: the human's hold on the object's direction
+    yaw_d: jax.Array  # N m s/rad
 
 
 def _arr(x) -> jax.Array:
@@ -37,7 +54,7 @@ def _arr(x) -> jax.Array:
 
 def make_scenario(
     t_knots, v_knots, *, human_m=TSUJI_M, human_d=TSUJI_D, human_k=TSUJI_K, object_weight=OBJECT_WEIGHT,
-    duration: float | None = None,
+    yaw_k=HUMAN_YAW_K, yaw_d=HUMAN_YAW_D,
 ) -> Scenario:
     """A validated Scenario; a one-line ValueError names what is wrong."""
     t = np.asarray(t_knots, float)
@@ -55,9 +72,11 @@ def make_scenario(
         a = np.asarray(val, float)
         if a.shape != (2,) or not np.all(np.isfinite(a)) or np.any(a < 0):
             raise ValueError(f"scenario {name} must be 2 finite non-negative values, got {val!r}")
-    if not np.isfinite(object_weight) or object_weight < 0:
-        raise ValueError(f"scenario object_weight must be finite and >= 0, got {object_weight!r}")
-    return Scenario(_arr(t), _arr(v), _arr(human_m), _arr(human_d), _arr(human_k), _arr(object_weight))
+    for name, val in (("object_weight", object_weight), ("yaw_k", yaw_k), ("yaw_d", yaw_d)):
+        if not np.isfinite(val) or val < 0:
+            raise ValueError(f"scenario {name} must be finite and >= 0, got {val!r}")
+    return Scenario(_arr(t), _arr(v), _arr(human_m), _arr(human_d), _arr(human_k), _arr(object_weight), _arr(yaw_k),
+                    _arr(yaw_d))
 
 
 def duration(sc: Scenario) -> float:
@@ -94,9 +113,10 @@ def _segments(*pieces) -> tuple[np.ndarray, np.ndarray]:
     return np.array(t), np.array(v)
 
 
-def _stop_and_go() -> Scenario:
-    t, v = _segments((1.0, (0, 0)), (1.0, (0.3, 0)), (1.5, (0.3, 0)), (1.0, (0, 0)), (2.0, (0, 0)),
-                     (1.0, (0.3, 0)), (1.5, (0.3, 0)), (1.0, (0, 0)), (3.0, (0, 0)))
+def _stop_and_go(heading: float = -0.1) -> Scenario:
+    u = np.array([np.cos(heading), np.sin(heading)])
+    t, v = _segments((1.0, 0 * u), (1.0, 0.3 * u), (1.5, 0.3 * u), (1.0, 0 * u), (2.0, 0 * u),
+                     (1.0, 0.3 * u), (1.5, 0.3 * u), (1.0, 0 * u), (6.0, 0 * u))
     return make_scenario(t, v)
 
 
@@ -106,12 +126,18 @@ def _turn() -> Scenario:
     return make_scenario(t, v)
 
 
+# The paper's task (Figs. 10-11 are lost in the text): rest 1 s, speed up past v_a to 0.3 m/s, carry
+# the object 1 m along W X (PAPER_HEADING off the robot's heading), stop, then hold while the
+# platform reconfigures; PAPER_HOLD is long enough for the heading and V to settle with the
+# working gains (about 40 s after the stop: cost.settle_time).
+PAPER_HOLD = 45.0  # s
+
 SCENARIOS = {
-    "paper": lambda: transport(),
+    "paper": lambda: transport(heading=PAPER_HEADING, t_hold=PAPER_HOLD),
     "stop_and_go": _stop_and_go,
     "turn": _turn,
-    "slow": lambda: transport(distance=0.8, speed=0.15, t_ramp=1.5),
-    "fast": lambda: transport(distance=1.5, speed=0.5, t_ramp=1.0),
+    "slow": lambda: transport(distance=0.8, speed=0.15, t_ramp=1.5, heading=-0.15, t_hold=6.0),
+    "fast": lambda: transport(distance=1.5, speed=0.5, t_ramp=1.0, heading=0.15, t_hold=6.0),
     # the paper's task in 3 s (a CPU-sized tuning run): 0.3 m at 0.3 m/s, then a 1.3 s hold
     "short": lambda: transport(distance=0.3, speed=0.3, t_rest=0.3, t_ramp=0.4, t_hold=1.3),
 }
@@ -175,6 +201,20 @@ def human_force(
     f_hand = sc.human_m * acc + (m_h - sc.human_m) * x_ddot + spring
     zero = jnp.zeros(1, f_hum.dtype)
     return jnp.concatenate([f_hum, zero]), jnp.concatenate([f_hand, (m_h * gravity)[None]])
+
+
+def object_yaw(cp: jax.Array, ee: jax.Array, cp_vel: jax.Array, ee_vel: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The handled object's direction in the horizontal plane (joint 5 -> handled point) and its rate."""
+    r = ee[:2] - cp[:2]
+    dr = ee_vel[:2] - cp_vel[:2]
+    psi = jnp.arctan2(r[1], r[0])
+    return psi, (r[0] * dr[1] - r[1] * dr[0]) / jnp.maximum(r @ r, 1e-12)
+
+
+def yaw_torque(sc: Scenario, psi0: jax.Array, psi: jax.Array, psi_dot: jax.Array) -> jax.Array:
+    """The human's torque about the vertical holding the object's direction at psi0, N m."""
+    err = jnp.arctan2(jnp.sin(psi0 - psi), jnp.cos(psi0 - psi))  # wrapped to (-pi, pi]
+    return sc.yaw_k * err - sc.yaw_d * psi_dot
 
 
 def weight_force(sc: Scenario) -> jax.Array:

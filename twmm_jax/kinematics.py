@@ -358,16 +358,35 @@ def config_jacobian(geom: Geometry, l1, l2, q1, q5) -> jax.Array:
     )
 
 
-def manipulability(geom: Geometry, l1, l2, q1, q5) -> jax.Array:
-    """V(q1, q5) = sqrt(det(J' J'^T)) = (R^2 / W) |C|, eq. (33), written in its closed form."""
-    _, c = handled_point_sc(l1, l2, q1, q5)
-    return geom.wheel_radius**2 / geom.tread * jnp.abs(c)  # d|C|/dC = sign(C): 0, finite, at C = 0
+# The two readings of eq. (33). The extracted paper prints V = det(J' J'^T) (eq. 33 and Fig. 7's
+# caption); Yoshikawa's manipulability is its square root. det(J' J'^T) = (R^2/W)^2 C^2 here, so
+# the readings differ by a factor (R^2/W)|C| ~ 0.05 and so does the meaning of K_p^phi (eq. 34).
+MANIPULABILITY_READINGS = ("det", "sqrt")
 
 
-def manipulability_grad_q5(geom: Geometry, l1, l2, q1, q5) -> jax.Array:
-    """dV/dq5 in closed form: (R^2 / W) sign(C) L2 sin(q1 - q5), used by eq. (34)."""
+def manipulability(geom: Geometry, l1, l2, q1, q5, reading: str = "det") -> jax.Array:
+    """V(q1, q5) of eq. (33) in closed form: 'det' = det(J' J'^T) = (R^2/W)^2 C^2 (as printed), or
+    'sqrt' = sqrt(det(J' J'^T)) = (R^2/W) |C| (Yoshikawa's measure)."""
     _, c = handled_point_sc(l1, l2, q1, q5)
-    return geom.wheel_radius**2 / geom.tread * jnp.sign(c) * l2 * jnp.sin(q1 - q5)
+    a = geom.wheel_radius**2 / geom.tread
+    if reading == "det":
+        return (a * c) ** 2
+    if reading == "sqrt":
+        return a * jnp.abs(c)  # d|C|/dC = sign(C): 0, finite, at C = 0
+    raise ValueError(f"unknown manipulability reading {reading!r}; known: {', '.join(MANIPULABILITY_READINGS)}")
+
+
+def manipulability_grad_q5(geom: Geometry, l1, l2, q1, q5, reading: str = "det") -> jax.Array:
+    """dV/dq5 in closed form, used by eq. (34): dC/dq5 = L2 sin(q1 - q5), times 2 (R^2/W)^2 C ('det')
+    or (R^2/W) sign(C) ('sqrt')."""
+    _, c = handled_point_sc(l1, l2, q1, q5)
+    a = geom.wheel_radius**2 / geom.tread
+    dc = l2 * jnp.sin(q1 - q5)
+    if reading == "det":
+        return 2.0 * a**2 * c * dc
+    if reading == "sqrt":
+        return a * jnp.sign(c) * dc
+    raise ValueError(f"unknown manipulability reading {reading!r}; known: {', '.join(MANIPULABILITY_READINGS)}")
 
 
 def chain_mass_matrix(geom: Geometry, q: jax.Array) -> jax.Array:

@@ -1,7 +1,7 @@
 """python -m twmm_jax.reproduce --out DIR: the paper's simulation (Section IV) with its gains.
 
-Writes the five figures (Figs. 10-14) as PNG, the time series as Parquet, the metrics as JSON,
-and prints a short table.
+Writes the five figures (Figs. 10-14) as PNG, an animation of the run (GIF: side and top views),
+a frame strip (PNG), the time series as Parquet, the metrics as JSON, and prints a short table.
 """
 from __future__ import annotations
 
@@ -11,35 +11,46 @@ import pathlib
 import sys
 import time
 
+STRIP_TIMES = (0.5, 3.0, 6.0, 12.0, 24.0, 40.0)  # s: the frame strip's moments (those past the end are dropped)
+
 
 def _parse(argv):
     ap = argparse.ArgumentParser(prog="python -m twmm_jax.reproduce", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="out/reproduce", help="output directory (default: out/reproduce)")
     ap.add_argument("--scenario", default="paper", help="scenario name (default: paper)")
     ap.add_argument("--gains", default="paper", choices=("paper", "table-iv"),
-                    help="'paper': Table IV with K_p^phi = 3e3, the smallest change that works here; "
+                    help="'paper': the working gains (Table IV with K_p^phi lowered, control/params.py); "
                          "'table-iv': Table IV exactly")
+    ap.add_argument("--manipulability", default="det", choices=("det", "sqrt"), help="the reading of V in eq. (33)")
+    ap.add_argument("--variant", default="modelled", choices=("modelled", "ideal"),
+                    help="the robot: 'modelled' (torque limits, mu = 1) or 'ideal' (no limits, no slip)")
+    ap.add_argument("--engine", default="auto", choices=("auto", "mjx", "c"),
+                    help="physics engine (default: mjx on a GPU, MuJoCo's C engine on a CPU)")
     ap.add_argument("--decimation", type=int, default=10, help="keep one sample every N steps (default 10)")
     ap.add_argument("--horizon", type=float, default=None, help="simulate only the first SECONDS (default: all)")
-    ap.add_argument("--precision", default="float32", choices=("float32", "float64"))
+    ap.add_argument("--precision", default="float64", choices=("float32", "float64"))
+    ap.add_argument("--no-animation", action="store_true", help="skip the GIF (it takes about a minute)")
     return ap.parse_args(argv)
 
 
 def main(argv=None) -> int:
-    """Run the paper's scenario and write its figures, time series and metrics."""
+    """Run the paper's scenario and write its figures, animation, time series and metrics."""
     args = _parse(argv)
     from twmm_jax import human
 
     try:
         sc = human.scenario(args.scenario)
+        if args.decimation <= 0:
+            raise ValueError(f"--decimation must be positive, got {args.decimation}")
+        if args.horizon is not None and not args.horizon > 0:
+            raise ValueError(f"--horizon must be > 0, got {args.horizon:g}")
+        out = pathlib.Path(args.out)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ValueError(f"cannot write to {out}: {e.strerror}") from None
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
-    out = pathlib.Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        print(f"error: cannot write to {out}: {e.strerror}", file=sys.stderr)
         return 2
 
     from twmm_jax import precision
@@ -52,33 +63,31 @@ def main(argv=None) -> int:
     import pyarrow.parquet as pq
 
     from twmm_jax import cost, plots, sim
+    from twmm_jax import engine as E
     from twmm_jax import robot as rb
+    from twmm_jax.control import controller as ctl
     from twmm_jax.control import params as P
 
-    robot = rb.load()
+    robot = rb.load(variant=args.variant)
+    engine = E.default_name() if args.engine == "auto" else args.engine
     gains = P.PAPER if args.gains == "paper" else P.TABLE_IV
-    n = sim.n_steps_for(robot, sc)
-    if args.horizon is not None:
-        if args.horizon <= 0:
-            print(f"error: --horizon must be > 0, got {args.horizon:g}", file=sys.stderr)
-            return 2
-        n = min(n, int(round(args.horizon / robot.dt)))
-    if args.decimation <= 0 or n < args.decimation:
-        print(f"error: --decimation must be in 1..{n}, got {args.decimation}", file=sys.stderr)
-        return 2
-    n -= n % args.decimation
-    print(f"scenario {args.scenario}: {n} steps of {robot.dt * 1e3:g} ms on {jax.devices()[0].platform}; gains: {args.gains}")
-    rollout = jax.jit(sim.make_rollout(robot, n, args.decimation))
+    seconds = human.duration(sc) if args.horizon is None else min(args.horizon, human.duration(sc))
+    n = sim.n_steps_for(robot, seconds, args.decimation)
+    print(f"scenario {args.scenario}: {n} steps of {robot.dt * 1e3:g} ms on the {engine} engine ({jax.default_backend()}, "
+          f"{args.precision}); gains: {args.gains}; V = {args.manipulability}; robot: {args.variant}")
+    controller = ctl.make(robot, ctl.Design(manipulability=args.manipulability))
+    rollout = jax.jit(sim.make_rollout(robot, n, args.decimation, engine=engine, controller=controller))
     t0 = time.perf_counter()
     trace = jax.block_until_ready(rollout(P.as_arrays(gains), sc))
     elapsed = time.perf_counter() - t0
     m = cost.metrics(trace, robot.dt * args.decimation)
     metrics = {k: float(v) for k, v in m._asdict().items()}
     metrics["loss"] = float(cost.loss(trace))
+    metrics["stop_time"] = float(cost.stop_time(trace))
 
     tr = jax.tree.map(np.asarray, trace)
-    cols = {"t": tr.t, "q0": tr.q0, "q0_dot": tr.q0_dot, "q0_cmd": tr.q0_cmd, "phi": tr.phi, "k": tr.k,
-            "V": tr.manipulability, "v_obj": tr.v_obj, "fallen": tr.fallen}
+    cols = {"t": tr.t, "q0": tr.q0, "q0_dot": tr.q0_dot, "q0_cmd": tr.q0_cmd, "phi": tr.phi, "phi_dot": tr.phi_dot,
+            "k": tr.k, "V": tr.manipulability, "v_obj": tr.v_obj, "yaw_torque": tr.yaw_torque, "fallen": tr.fallen}
     for name, arr, axes in (("f_hum", tr.f_hum, "xyz"), ("f_hat", tr.f_hat, "xyz"), ("obj", tr.obj_pos, "xyz"),
                             ("obj_vel", tr.obj_vel, "xyz"), ("obj_des", tr.obj_des, "xy"), ("base", tr.base_pos, "xyz"),
                             ("x_err", tr.x_err, "xyz")):
@@ -87,16 +96,57 @@ def main(argv=None) -> int:
     for i, a in enumerate(("wheel_r", "wheel_l", "q1", "q2", "q3", "q4")):
         cols[f"tau_{a}"] = tr.ctrl[:, i]
     pq.write_table(pa.table(cols), out / "timeseries.parquet")
-    (out / "metrics.json").write_text(json.dumps({"scenario": args.scenario, "gains": args.gains,
-                                                  "params": {k: float(v) for k, v in gains._asdict().items()},
-                                                  "metrics": metrics}, indent=2))
+    (out / "metrics.json").write_text(json.dumps({
+        "scenario": args.scenario, "gains": args.gains, "manipulability": args.manipulability, "variant": args.variant,
+        "engine": engine, "precision": args.precision, "params": {k: float(v) for k, v in gains._asdict().items()},
+        "metrics": metrics}, indent=2))
     figs = plots.paper_figures(trace, out, label=f"{args.gains} gains")
     print(f"simulated {n * robot.dt:.1f} s in {elapsed:.1f} s (compilation included)")
     print(f"{'metric':<16}{'value':>12}")
-    for k in ("force_rms", "force_peak", "pitch_max", "fell", "v_moving", "v_end", "phi_change", "tracking_rms", "loss"):
+    for k in ("force_rms", "force_peak", "balance_rms", "fall_margin", "lean_max", "fell", "v_moving", "v_end", "v_ratio",
+              "phi_change", "stop_time", "settle_time", "tracking_rms", "loss"):
         print(f"{k:<16}{metrics[k]:>12.4f}")
-    print(f"wrote {out / 'timeseries.parquet'}, {out / 'metrics.json'} and {len(figs)} figures in {out}")
+    written = [out / "timeseries.parquet", out / "metrics.json"]
+    strip = [x for x in STRIP_TIMES if x <= float(tr.t[-1])]
+    written.append(plots.frame_strip(tr, robot, out / "frames.png", strip))
+    if not args.no_animation:
+        written.append(plots.animate(tr, robot, out / "animation.gif", title=f"{args.scenario}, {args.gains} gains"))
+    written.append(_mp4_note(robot, tr, out))
+    print(f"wrote {', '.join(p.name for p in written if p is not None)} and {len(figs)} figures in {out}")
     return 0
+
+
+def _mp4_note(robot, tr, out: pathlib.Path):
+    """MuJoCo's own renderer as MP4 where an OpenGL backend and ffmpeg are available; else a note."""
+    import shutil
+
+    if shutil.which("ffmpeg") is None:
+        print("no MP4: ffmpeg is not installed (the GIF shows the same run)")
+        return None
+    try:
+        import mujoco
+
+        renderer = mujoco.Renderer(robot.mj_model, 240, 320)
+    except Exception as e:  # no OpenGL context on this machine (MUJOCO_GL=egl or osmesa needs a driver)
+        print(f"no MP4: MuJoCo's renderer has no OpenGL backend here ({type(e).__name__}); the GIF shows the same run")
+        return None
+    import subprocess
+
+    import numpy as np
+
+    d = mujoco.MjData(robot.mj_model)
+    path = out / "render.mp4"
+    proc = subprocess.Popen(["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", "320x240",
+                             "-r", "20", "-i", "-", "-pix_fmt", "yuv420p", str(path)], stdin=subprocess.PIPE)
+    step = max(1, int(round(0.05 / float(tr.t[1] - tr.t[0]))))
+    for q in np.asarray(tr.qpos)[::step]:
+        d.qpos[:] = q
+        mujoco.mj_forward(robot.mj_model, d)
+        renderer.update_scene(d)
+        proc.stdin.write(renderer.render().tobytes())
+    proc.stdin.close()
+    proc.wait()
+    return path
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ else reads them off the loaded model.
 """
 from __future__ import annotations
 
+import copy
 import functools
 import pathlib
 from typing import NamedTuple
@@ -40,6 +41,7 @@ class Indices(NamedTuple):
     ctrl: dict  # actuator name -> ctrl index
     base_body: int
     ee_body: int
+    cp_body: int  # link 3, which carries the control point
     hand_body: int  # the human's hand at the end-effector (its mass is the human model's)
     cp_site: int
     ee_site: int
@@ -78,7 +80,8 @@ class Truth(NamedTuple):
 
     base_pos: jax.Array  # (3,) axle midpoint in Sigma_W
     base_vel: jax.Array  # (3,)
-    cp_pos: jax.Array  # (3,) control point in Sigma_W
+    cp_pos: jax.Array  # (3,) control point in Sigma_W (joint 5)
+    cp_vel: jax.Array  # (3,)
     ee_pos: jax.Array  # (3,) end-effector (handled point) in Sigma_W
     ee_vel: jax.Array  # (3,)
 
@@ -117,6 +120,7 @@ def _indices(m: mujoco.MjModel) -> Indices:
         ctrl={n: obj(mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in ACTUATORS},
         base_body=obj(mujoco.mjtObj.mjOBJ_BODY, "link0"),
         ee_body=obj(mujoco.mjtObj.mjOBJ_BODY, "link5"),
+        cp_body=obj(mujoco.mjtObj.mjOBJ_BODY, "link3"),
         hand_body=obj(mujoco.mjtObj.mjOBJ_BODY, "hand"),
         cp_site=obj(mujoco.mjtObj.mjOBJ_SITE, "control_point"),
         ee_site=obj(mujoco.mjtObj.mjOBJ_SITE, "end_effector"),
@@ -132,10 +136,37 @@ def from_mj_model(m: mujoco.MjModel) -> Robot:
     return Robot(mj_model=m, mjx_model=mjx.put_model(m), geometry=kinematics.geometry_from_model(m), idx=idx)
 
 
+# "modelled": the MJCF as written (torque limits, mu = 1); "ideal": what the paper's model assumes,
+# no torque limit on any motor and rolling without slip (friction raised to the MJCF's custom
+# number ideal_friction, on elliptic friction cones: pyramidal cones with mu >= 10 make the
+# one-iteration Newton solver unstable within 0.2 s here).
+VARIANTS = ("modelled", "ideal")
+
+
+def with_variant(m: mujoco.MjModel, variant: str) -> mujoco.MjModel:
+    """A copy of `m` as the named variant (see VARIANTS); an unknown name is a one-line error."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown robot variant {variant!r}; known: {', '.join(VARIANTS)}")
+    m = copy.deepcopy(m)
+    if variant == "ideal":
+        i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "ideal_friction")
+        if i < 0:
+            raise ModelError("model has no custom numeric 'ideal_friction' (the ideal variant's friction)")
+        mu = float(m.numeric_data[m.numeric_adr[i]])
+        m.actuator_ctrllimited[:] = 0
+        m.geom_friction[:, 0] = mu
+        m.pair_friction[:, :2] = mu  # the two tangential directions of the floor-wheel pairs
+        m.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    return m
+
+
 @functools.lru_cache(maxsize=4)
-def load(path: str | None = None) -> Robot:
-    """Load the robot once per process (cached): MjModel, mjx.Model, geometry and indices."""
-    return from_mj_model(load_mj_model(MODEL_PATH if path is None else path))
+def load(path: str | None = None, variant: str = "modelled") -> Robot:
+    """Load the robot once per process (cached): MjModel, mjx.Model, geometry and indices.
+
+    variant: 'modelled' (the MJCF as written) or 'ideal' (no torque limits, no slip); VARIANTS.
+    """
+    return from_mj_model(with_variant(load_mj_model(MODEL_PATH if path is None else path), variant))
 
 
 def _quat_to_mat(q: jax.Array) -> jax.Array:
@@ -192,17 +223,18 @@ def truth(robot: Robot, d: mjx.Data) -> Truth:
     i = robot.idx
     qvel = jnp.asarray(d.qvel)
     site_xpos = jnp.asarray(d.site_xpos)
-    ee = site_xpos[i.ee_site]
-    # velocity of the end-effector site from the link5 body's spatial velocity
-    cvel = jnp.asarray(d.cvel)[i.ee_body]  # (rot, lin) about the COM of the link5's tree (link0's subtree)
+    ee, cp = site_xpos[i.ee_site], site_xpos[i.cp_site]
+    # site velocities from their bodies' spatial velocities (rot, lin) about the COM of the tree
+    cvel = jnp.asarray(d.cvel)
     com = jnp.asarray(d.subtree_com)[i.base_body]
-    ee_vel = cvel[3:] + jnp.cross(cvel[:3], ee - com)
+    velocity = lambda body, p: cvel[body, 3:] + jnp.cross(cvel[body, :3], p - com)  # noqa: E731
     return Truth(
         base_pos=jnp.asarray(d.qpos)[i.root_qpos : i.root_qpos + 3],
         base_vel=qvel[i.root_qvel : i.root_qvel + 3],
-        cp_pos=site_xpos[i.cp_site],
+        cp_pos=cp,
+        cp_vel=velocity(i.cp_body, cp),
         ee_pos=ee,
-        ee_vel=ee_vel,
+        ee_vel=velocity(i.ee_body, ee),
     )
 
 
@@ -238,6 +270,43 @@ def rest_qpos(robot: Robot, *, pitch: float | None = None, phi: float = 0.0, pay
     qpos[i.root_qpos + 3 : i.root_qpos + 7] = yaw_pitch_quat(phi, q0)
     qpos[i.root_qpos + 2] = _settled_height(robot, qpos, payload_mass)
     return qpos
+
+
+# payload masses (kg) between which rest_qpos_fn interpolates the settled height (linear: the soft
+# contacts' penetration grows with the weight they carry)
+_HEIGHT_MASSES = (0.0, 3.0)
+
+
+def rest_qpos_fn(robot: Robot):
+    """rest_qpos as a pure JAX function of the payload mass (kg), for a start balanced with each
+    scenario's object under jit and vmap: the same fixed point for the pitch and q4, the same
+    quaternion, and the settled height interpolated between two of _settled_height's bisections."""
+    m = robot.mj_model
+    key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, "rest")
+    base = np.array(m.key_qpos[key])
+    i = robot.idx
+    arm = list(i.arm_qpos)
+    heights = [float(rest_qpos(robot, payload_mass=p)[i.root_qpos + 2]) for p in _HEIGHT_MASSES]
+    slope = (heights[1] - heights[0]) / (_HEIGHT_MASSES[1] - _HEIGHT_MASSES[0])
+    geom = robot.geometry
+
+    def qpos_of(payload_mass: jax.Array) -> jax.Array:
+        dtype = jnp.result_type(float)
+        def iterate(_, q0):  # as rest_qpos: contracts fast
+            return kinematics.balance_pitch(geom, level(q0), payload_mass)
+
+        def level(q0):  # q4 with the 3rd link horizontal
+            q_arm = jnp.asarray(base[arm], dtype)
+            return q_arm.at[3].set(-(q0 + q_arm[1] + q_arm[2]))
+
+        q0 = jax.lax.fori_loop(0, 50, iterate, jnp.zeros((), dtype))
+        q_arm = level(q0)
+        quat = jnp.stack([jnp.cos(q0 / 2), 0.0 * q0, jnp.sin(q0 / 2), 0.0 * q0])  # Ry(q0), heading 0
+        qpos = jnp.asarray(base, dtype).at[jnp.array(arm)].set(q_arm)
+        qpos = qpos.at[i.root_qpos + 3 : i.root_qpos + 7].set(quat)
+        return qpos.at[i.root_qpos + 2].set(heights[0] + slope * (payload_mass - _HEIGHT_MASSES[0]))
+
+    return qpos_of
 
 
 def _settled_height(robot: Robot, qpos: np.ndarray, payload_mass: float) -> float:

@@ -5,6 +5,7 @@ to the partner rather than fitted to one human. Draws (each independent, from on
 
 - the human's impedance: each of M, D, K per axis is Tsuji's value times exp(sigma * N(0, 1))
   (log-normal, median Tsuji's value; sigma = `impedance_sigma`, 0.3 by default: about +-35 %);
+- the human's hold on the object's direction (human.HUMAN_YAW_K, _D): the same log-normal factor;
 - the object's mass: uniform on `mass_range` kg (the paper carries 1 kg), weight m g.
 
 The randomised scenarios reuse the named trajectories in turn. Scenarios of different lengths
@@ -67,9 +68,11 @@ def randomised(base: human.Scenario, rng: np.random.Generator, spec: SetSpec, gr
         return np.asarray(value, float) * np.exp(spec.impedance_sigma * rng.normal(size=2))
 
     mass = rng.uniform(*spec.mass_range)
+    yaw = np.exp(spec.impedance_sigma * rng.normal(size=2))
     return human.make_scenario(
         np.asarray(base.t_knots), np.asarray(base.v_knots), human_m=draw(human.TSUJI_M), human_d=draw(human.TSUJI_D),
-        human_k=draw(human.TSUJI_K), object_weight=mass * gravity,
+        human_k=draw(human.TSUJI_K), object_weight=mass * gravity, yaw_k=human.HUMAN_YAW_K * yaw[0],
+        yaw_d=human.HUMAN_YAW_D * yaw[1],
     )
 
 
@@ -109,10 +112,30 @@ def build(spec: SetSpec, gravity: float) -> ScenarioSet:
     return stack(items, labels)
 
 
+def partner_range(gravity: float) -> ScenarioSet:
+    """The partners a user will meet, at the corners of their range (an evaluation set):
+
+    humans of half and of twice Tsuji's impedance (M, D, K and the yaw hold together), objects of
+    0.5 and 2.5 kg, on a 0.08 m/s creep and a 0.45 m/s carry, each with a 6 s hold: 8 scenarios.
+    """
+    trajectories = {"creep": dict(distance=0.4, speed=0.08, t_ramp=1.0, t_hold=6.0),
+                    "carry": dict(distance=1.35, speed=0.45, t_ramp=1.0, t_hold=6.0)}
+    items, labels = [], []
+    for traj, kw in trajectories.items():
+        for factor in (0.5, 2.0):
+            for mass in (0.5, 2.5):
+                items.append(human.transport(
+                    **kw, heading=human.PAPER_HEADING, human_m=factor * np.asarray(human.TSUJI_M),
+                    human_d=factor * np.asarray(human.TSUJI_D), human_k=factor * np.asarray(human.TSUJI_K),
+                    yaw_k=factor * human.HUMAN_YAW_K, yaw_d=factor * human.HUMAN_YAW_D, object_weight=mass * gravity))
+                labels.append(f"{traj}-x{factor:g}-{mass:g}kg")
+    return stack(items, labels)
+
+
 def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
     """The evaluation set: the other trajectories, and humans and objects not trained on."""
     return SetSpec(names=("stop_and_go", "turn", "slow", "fast"), n_random=n_random, seed=seed,
                    impedance_sigma=0.4, mass_range=(0.5, 1.5))
 
 
-__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "pad_knots", "randomised", "stack"]
+__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "partner_range", "pad_knots", "randomised", "stack"]

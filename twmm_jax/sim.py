@@ -1,25 +1,29 @@
-"""Closed-loop rollouts: sense -> controller -> human force -> mjx.step, as one lax.scan.
+"""Closed-loop rollouts: sense -> controller -> human force -> physics step, as one lax.scan.
 
-    rollout = sim.make_rollout(robot, n_steps=12000, decimation=10)
+    rollout = sim.make_rollout(robot, n_steps=9330, decimation=10)            # MJX
+    rollout = sim.make_rollout(robot, n_steps=9330, decimation=10, engine="c")  # MuJoCo's C engine
     trace = jax.jit(rollout)(params, scenario)
 
-`make_rollout` closes over what is static (the model, the horizon, the decimation); the returned
-function is pure in (params, scenario) and vmaps over either.
+`make_rollout` closes over what is static (the engine, the horizon, the decimation); the returned
+function is pure in (params, scenario) and vmaps over either. Both engines run this one scan body
+(the controller, the human, the fall and divergence guards, the trace): only the physics step
+differs (twmm_jax/engine.py).
 """
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
+from twmm_jax import engine as E
 from twmm_jax import human
 from twmm_jax import robot as rb
 from twmm_jax.control import controller as ctl
 from twmm_jax.control.params import Params
 
 FALL_PITCH = 1.2  # rad: |q0| past this is a fall (the body's balancing lean is ~0.5 rad)
+DECIMATION = 10  # steps between trace rows in every CLI (10 ms at the model's 1 ms step)
 
 
 class Trace(NamedTuple):
@@ -28,17 +32,20 @@ class Trace(NamedTuple):
     t: jax.Array  # s
     q0: jax.Array  # body pitch, rad
     q0_dot: jax.Array  # rad/s
-    q0_cmd: jax.Array  # commanded pitch (eq. 38), rad
+    q0_cmd: jax.Array  # commanded pitch (eq. 38), rad: the balance the controller asks for
     phi: jax.Array  # heading, rad
+    phi_dot: jax.Array  # heading rate, rad/s
     k: jax.Array  # switching function (35)
     manipulability: jax.Array  # V (33)
     v_obj: jax.Array  # object speed as the controller estimates it, m/s
     f_hum: jax.Array  # (3,) true human force on the object, Sigma_W, N
     f_hat: jax.Array  # (3,) the RTOB's estimate at the control point, Sigma_R, N
+    yaw_torque: jax.Array  # the human's torque holding the object's direction, N m
     obj_pos: jax.Array  # (3,) handled point, Sigma_W, m
     obj_vel: jax.Array  # (3,)
     obj_des: jax.Array  # (2,) desired handled point, Sigma_W, m
     base_pos: jax.Array  # (3,) axle midpoint, Sigma_W, m
+    qpos: jax.Array  # (nq,) the whole configuration (for animations and replays)
     ctrl: jax.Array  # (6,) applied torques, N m
     x_err: jax.Array  # (3,) control point's displacement from its rest point, Sigma_R, m
     fallen: jax.Array  # bool: fallen or diverged by now (the state is frozen from then on)
@@ -46,7 +53,7 @@ class Trace(NamedTuple):
 
 
 class _Carry(NamedTuple):
-    d: mjx.Data
+    phys: Any  # the engine's state (mjx.Data or engine.CState)
     ctrl_state: ctl.ControllerState
     obj_vel: jax.Array  # (3,) handled point's velocity after the last step
     obj_acc: jax.Array  # (3,) and its acceleration over the last step
@@ -54,37 +61,36 @@ class _Carry(NamedTuple):
     diverged: jax.Array
 
 
-def _hand_force(robot: rb.Robot, d: mjx.Data, force: jax.Array) -> jax.Array:
-    """xfrc_applied with `force` on the hand body, a point mass at the end-effector (no torque)."""
-    return jnp.zeros_like(d.xfrc_applied).at[robot.idx.hand_body, :3].set(force)
-
-
-def with_hand(robot: rb.Robot, model: mjx.Model, sc: human.Scenario) -> mjx.Model:
-    """The model with the hand body's mass set to the scenario's human (vmappable over scenarios)."""
-    return model.replace(body_mass=model.body_mass.at[robot.idx.hand_body].set(human.hand_mass(sc)))
-
-
-def _to_robot_frame(phi: jax.Array, v: jax.Array) -> jax.Array:
+def to_robot_frame(phi: jax.Array, v: jax.Array) -> jax.Array:
     """A Sigma_W vector in the yaw-aligned Sigma_R."""
     c, s = jnp.cos(phi), jnp.sin(phi)
     return jnp.stack([c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]])
 
 
-def n_steps_for(robot: rb.Robot, sc: human.Scenario) -> int:
-    """Simulation steps covering the scenario."""
-    return int(round(human.duration(sc) / robot.dt))
+def n_steps_for(robot: rb.Robot, seconds: float, decimation: int = DECIMATION) -> int:
+    """Simulation steps covering `seconds`, rounded to a multiple of decimation (at least one row)."""
+    if not seconds > 0:
+        raise ValueError(f"a horizon must be positive seconds, got {seconds!r}")
+    return max(decimation, int(round(seconds / robot.dt)) // decimation * decimation)
+
+
+def rest_qpos(robot: rb.Robot) -> Any:
+    """The start of every rollout: at rest, balanced with the paper's object, heading 0."""
+    return rb.rest_qpos(robot, payload_mass=human.OBJECT_WEIGHT / float(robot.geometry.gravity))
 
 
 def make_rollout(
-    robot: rb.Robot, n_steps: int, decimation: int = 10, *, fall_pitch: float = FALL_PITCH,
-    controller: ctl.Controller | None = None, checkpoint: bool = False, truncate_every: int | None = None,
-) -> Callable[[Params, human.Scenario], Trace]:
-    """A pure rollout(params, scenario) -> Trace of n_steps simulation steps.
+    robot: rb.Robot, n_steps: int, decimation: int = DECIMATION, *, engine: str | E.Engine = "mjx",
+    fall_pitch: float = FALL_PITCH, controller: ctl.Controller | None = None, checkpoint: bool = False,
+    truncate_every: int | None = None,
+) -> Callable[..., Trace]:
+    """A pure rollout(params, scenario, state0=None) -> Trace of n_steps simulation steps.
 
     Args:
-      robot: the loaded robot (its mjx.Model is closed over; batch Model fields with vmap elsewhere).
+      robot: the loaded robot.
       n_steps: horizon in simulation steps (a multiple of `decimation`).
       decimation: keep one row of the trace every this many steps.
+      engine: 'mjx' (differentiable), 'c' (MuJoCo's C engine, forward only) or an engine.Engine.
       fall_pitch: |q0| beyond which the robot has fallen, rad.
       controller: the controller (default: the paper's, controller.make(robot)).
       checkpoint: rematerialise each `decimation`-step segment in reverse mode (jax.checkpoint), so
@@ -96,52 +102,56 @@ def make_rollout(
         raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
     if truncate_every is not None and truncate_every <= 0:
         raise ValueError(f"truncate_every must be a positive number of segments, got {truncate_every}")
+    eng = engine if isinstance(engine, E.Engine) else E.make(robot, engine)
     controller = controller or ctl.make(robot)
-    model = robot.mjx_model
     dt = robot.dt
-    d_rest = rb.mjx_data(robot, rb.rest_qpos(robot, payload_mass=human.OBJECT_WEIGHT / float(robot.geometry.gravity)))
+    gravity = robot.geometry.gravity
+    qpos_at_rest = rb.rest_qpos_fn(robot)
 
-    def rollout(params: Params, sc: human.Scenario, d0: mjx.Data | None = None) -> Trace:
-        """Closed-loop rollout from d0 (default: at rest, balanced with the paper's object)."""
-        d = d_rest if d0 is None else d0
-        m = with_hand(robot, model, sc)
-        gravity = robot.geometry.gravity
-        s0 = rb.sense(robot, d)
-        t0 = rb.truth(robot, d)
+    def rollout(params: Params, sc: human.Scenario, state0: Any = None) -> Trace:
+        """Closed-loop rollout from state0 (default: at rest, balanced with the scenario's object)."""
+        phys = eng.rest(qpos_at_rest(sc.object_weight / gravity)) if state0 is None else state0
+        model = eng.model_for(sc)
+        s0 = rb.sense(robot, phys)
+        t0 = rb.truth(robot, phys)
         origin = t0.ee_pos[:2]
+        psi0, _ = human.object_yaw(t0.cp_pos, t0.ee_pos, t0.cp_vel, t0.ee_vel)
+        weight = human.weight_force(sc)
         carry = _Carry(
-            d=d, ctrl_state=controller.init(params, s0, _to_robot_frame(s0.phi, human.weight_force(sc))), obj_vel=t0.ee_vel, obj_acc=jnp.zeros(3, t0.ee_vel.dtype),
-            fallen=jnp.array(False), diverged=jnp.array(False),
+            phys=phys, ctrl_state=controller.init(params, s0, to_robot_frame(s0.phi, weight)), obj_vel=t0.ee_vel,
+            obj_acc=jnp.zeros(3, t0.ee_vel.dtype), fallen=jnp.array(False), diverged=jnp.array(False),
         )
 
         def one_step(c: _Carry, _):
-            d = c.d
-            s = rb.sense(robot, d)
-            tr = rb.truth(robot, d)
+            s = rb.sense(robot, c.phys)
+            tr = rb.truth(robot, c.phys)
             torques, cstate, info = controller.step(params, c.ctrl_state, s)
-            f_hum, f_hand = human.human_force(sc, d.time, origin, tr.ee_pos[:2], tr.ee_vel[:2], c.obj_acc[:2], gravity)
-            xfrc = _hand_force(robot, d, f_hand + human.weight_force(sc))
-            d_next = mjx.step(m, d.replace(ctrl=torques, xfrc_applied=xfrc))
-            s_next = rb.sense(robot, d_next)
-            tr_next = rb.truth(robot, d_next)
-            finite = jnp.isfinite(d_next.qpos).all() & jnp.isfinite(d_next.qvel).all()
+            f_hum, f_hand = human.human_force(sc, c.phys.time, origin, tr.ee_pos[:2], tr.ee_vel[:2], c.obj_acc[:2], gravity)
+            psi, psi_dot = human.object_yaw(tr.cp_pos, tr.ee_pos, tr.cp_vel, tr.ee_vel)
+            yaw = human.yaw_torque(sc, psi0, psi, psi_dot)
+            wrench = jnp.concatenate([f_hand + weight, jnp.stack([0.0 * yaw, 0.0 * yaw, yaw])])
+            phys_next = eng.step(model, c.phys, torques, wrench, ~c.fallen)
+            s_next = rb.sense(robot, phys_next)
+            tr_next = rb.truth(robot, phys_next)
+            finite = jnp.isfinite(phys_next.qpos).all() & jnp.isfinite(phys_next.qvel).all()
             fallen = c.fallen | ~(finite & (jnp.abs(s_next.q0) < fall_pitch))
             diverged = c.diverged | (~c.fallen & ~finite)
             # divergence guard: once fallen, the state is frozen (fixed shapes, finite values)
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(fallen, b, a), new, old)  # noqa: E731
-            d_next = keep(d_next, d)
+            phys_next = keep(phys_next, c.phys)
             cstate = keep(cstate, c.ctrl_state)
             s_next, tr_next = keep((s_next, tr_next), (s, tr))
             obj_vel = jnp.where(fallen, c.obj_vel, tr_next.ee_vel)
             obj_acc = jnp.where(fallen, c.obj_acc, (tr_next.ee_vel - tr.ee_vel) / dt)
-            des, _, _ = human.desired(sc, d_next.time)
+            des, _, _ = human.desired(sc, phys_next.time)
             row = Trace(
-                t=d_next.time, q0=s_next.q0, q0_dot=s_next.q0_dot, q0_cmd=info.q0_cmd, phi=s_next.phi, k=info.k,
-                manipulability=info.manipulability, v_obj=info.v_obj, f_hum=jnp.where(fallen, 0.0, f_hum),
-                f_hat=info.f_hat, obj_pos=tr_next.ee_pos, obj_vel=obj_vel, obj_des=origin + des,
-                base_pos=d_next.qpos[:3], ctrl=torques, x_err=info.x_err, fallen=fallen, diverged=diverged,
+                t=phys_next.time, q0=s_next.q0, q0_dot=s_next.q0_dot, q0_cmd=info.q0_cmd, phi=s_next.phi,
+                phi_dot=s_next.phi_dot, k=info.k, manipulability=info.manipulability, v_obj=info.v_obj,
+                f_hum=jnp.where(fallen, 0.0, f_hum), f_hat=info.f_hat, yaw_torque=jnp.where(fallen, 0.0, yaw), obj_pos=tr_next.ee_pos, obj_vel=obj_vel,
+                obj_des=origin + des, base_pos=phys_next.qpos[:3], qpos=phys_next.qpos, ctrl=torques, x_err=info.x_err, fallen=fallen,
+                diverged=diverged,
             )
-            return _Carry(d_next, cstate, obj_vel, obj_acc, fallen, diverged), row
+            return _Carry(phys_next, cstate, obj_vel, obj_acc, fallen, diverged), row
 
         def segment(c: _Carry):
             c, rows = jax.lax.scan(one_step, c, None, length=decimation)
@@ -159,4 +169,8 @@ def make_rollout(
         _, trace = jax.lax.scan(chunk, carry, jnp.arange(n_steps // decimation))
         return trace
 
+    rollout.engine = eng
     return rollout
+
+
+__all__ = ["DECIMATION", "FALL_PITCH", "Trace", "make_rollout", "n_steps_for", "rest_qpos", "to_robot_frame"]

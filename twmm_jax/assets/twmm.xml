@@ -17,6 +17,9 @@
     q1 - q5, as in eqs. (29)-(32); joint 6 is a roll about link 5's axis (the object's posture);
   - q5 and q6 are passive, with damping 0.05 N m s/rad (a small bearing friction);
   - arm motors: +-60 N m (shoulder), +-40 N m (elbow), +-20 N m (wrist); wheel motors +-40 N m;
+    floor-wheel friction mu = 1 (rubber on a floor). The paper states no limit and assumes rolling
+    without slip: robot.load(variant="ideal") removes every torque limit and raises the friction
+    to the custom number ideal_friction below (the only place that number lives);
   - timestep 1 ms, Euler; Newton solver with iterations=1 and a fixed short line search, so that
     reverse-mode gradients pass through mjx.step (see DESIGN.md);
   - only the two wheels touch the floor (explicit contact pairs; all geoms have contype 0);
@@ -35,6 +38,11 @@
       <geom type="capsule" size="0.03" rgba="0.35 0.5 0.8 1"/>
     </default>
   </default>
+
+  <custom>
+    <!-- the floor-wheel friction of the "ideal" variant (robot.VARIANTS): no slip in practice -->
+    <numeric name="ideal_friction" data="100"/>
+  </custom>
 
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.9 0.9 0.9" rgb2="0.8 0.8 0.8" width="512" height="512"/>
@@ -117,10 +125,11 @@
   </actuator>
 
   <keyframe>
-    <!-- rest posture of the arm relative to the body: link 1 along the body, link 2 bent 107 deg;
-         the object held 0.15 rad off the arm's line (q5), as a partner a little to one side holds it
-         from it; robot.rest_qpos finds the body's balancing pitch and sets q4 so that the 3rd
-         link is horizontal (theta_3rd = 0, eq. 24): those two are not written here -->
-    <key name="rest" qpos="0 0 0.2  1 0 0 0  0 0  0 -1.5707963 1.8707963 0 0.15 0"/>
+    <!-- rest posture of the arm relative to the body: link 1 along the body, link 2 bent 107 deg,
+         the object along the arm's line (q5 = 0). That is an equilibrium of the configuration
+         control (eq. 34: dV/dq5 = 0), which acts from t = 0 with k = -1; a start off it turns the
+         platform during the rest. robot.rest_qpos finds the body's balancing pitch and sets q4 so
+         that the 3rd link is horizontal (theta_3rd = 0, eq. 24): those two are not written here -->
+    <key name="rest" qpos="0 0 0.2  1 0 0 0  0 0  0 -1.5707963 1.8707963 0 0 0"/>
   </keyframe>
 </mujoco>

@@ -71,6 +71,7 @@ def reference(
     load: jax.Array,
     f_hum: jax.Array,
     arm_qdd: jax.Array,
+    reading: str = "det",
 ) -> BaseReference:
     """Wheel acceleration references, eqs. (33)-(38).
 
@@ -83,6 +84,7 @@ def reference(
       load: (4,) low-passed load at the control point (RTOB): force in Sigma_R (N), pitch moment (N m).
       f_hum: (3,) the RTOB's human force at the control point (object's weight taken out), N.
       arm_qdd: (4,) the arm's q1''..q4'' references.
+      reading: the reading of V in eq. (33), 'det' (as printed) or 'sqrt' (kinematics.manipulability).
     """
     r, w = geom.wheel_radius, geom.tread
     v_p, _ = K.platform_velocity(geom, wheel_rates)
@@ -91,8 +93,8 @@ def reference(
     v_obj = object_speed(geom, q, q_dot, v_p, phi_dot)
     k = switching(params, v_obj)
     l1, l2 = K.horizontal_arm(geom, q)
-    v_man = K.manipulability(geom, l1, l2, q[1], q[5])
-    dv = K.manipulability_grad_q5(geom, l1, l2, q[1], q[5])
+    v_man = K.manipulability(geom, l1, l2, q[1], q[5], reading)
+    dv = K.manipulability_grad_q5(geom, l1, l2, q[1], q[5], reading)
     phi_dd = configuration_acceleration(params, k, dv, phi_dot)
 
     # body stabilisation, eqs. (36)-(38), on the pendulum evaluated where the robot is

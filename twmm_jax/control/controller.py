@@ -26,8 +26,53 @@ class Plant(NamedTuple):
 
     geometry: K.Geometry
     dt: float  # control period = simulation timestep, s
-    ctrl_low: jax.Array  # (6,) torque limits of [wheel_r, wheel_l, q1..q4], N m
+    ctrl_low: jax.Array  # (6,) torque limits of [wheel_r, wheel_l, q1..q4], N m (-inf: none)
     ctrl_high: jax.Array
+
+
+SATURATIONS = ("balance_first", "per_joint")
+
+
+class Design(NamedTuple):
+    """The controller's static choices (not tunable numbers: those are Params).
+
+    manipulability: the reading of V in eq. (33): 'det' = det(J' J'^T), as the paper prints it
+      (the default: with it Table IV's configuration pair K_p^phi = 1e6, K_v^phi = 90 is close to
+      critically damped, like its other two PD pairs), or 'sqrt' = sqrt(det), Yoshikawa's measure.
+    saturation: how torques past the wheels' limit are cut. 'balance_first': the wheels' common
+      (balance, eq. 38) torque is kept where it fits and the differential (turn, eq. 34) torque gets
+      what is left, as a balancing robot must; 'per_joint': each torque clipped on its own (a
+      saturated turn then takes the balance with it). The arm's torques are clipped per joint.
+    """
+
+    manipulability: str = "det"
+    saturation: str = "balance_first"
+
+
+def check_design(design: Design) -> Design:
+    """A one-line ValueError naming a bad choice."""
+    if design.manipulability not in K.MANIPULABILITY_READINGS:
+        raise ValueError(f"unknown manipulability reading {design.manipulability!r}; "
+                         f"known: {', '.join(K.MANIPULABILITY_READINGS)}")
+    if design.saturation not in SATURATIONS:
+        raise ValueError(f"unknown saturation {design.saturation!r}; known: {', '.join(SATURATIONS)}")
+    return design
+
+
+def saturate(tau: jax.Array, low: jax.Array, high: jax.Array, mode: str = "balance_first") -> jax.Array:
+    """Torques within their limits; `mode` as in Design.saturation.
+
+    balance_first: with b = (tau_r + tau_l) / 2 and d = (tau_r - tau_l) / 2, b is clipped to the
+    wheels' limit L and d to what is left, L - |b|, so tau_r, tau_l = b + d, b - d stay within
+    +-L while the balance channel keeps every torque that fits. Needs symmetric wheel limits.
+    """
+    if mode == "per_joint":
+        return jnp.clip(tau, low, high)
+    limit = jnp.minimum(high[:2].min(), -low[:2].max())
+    b = jnp.clip(0.5 * (tau[0] + tau[1]), -limit, limit)
+    room = limit - jnp.abs(b)
+    d = jnp.clip(0.5 * (tau[0] - tau[1]), -room, room)
+    return jnp.concatenate([jnp.stack([b + d, b - d]), jnp.clip(tau[2:], low[2:], high[2:])])
 
 
 class ControllerState(NamedTuple):
@@ -65,11 +110,16 @@ class Controller(NamedTuple):
     init: Callable[..., ControllerState]  # (params, sensors, load=None)
     step: Callable[[Params, ControllerState, Sensors], tuple[jax.Array, ControllerState, Info]]
     plant: Plant
+    design: Design
 
 
 def plant_from_robot(robot: Robot) -> Plant:
-    """The controller's knowledge of the robot, read off the model."""
-    rng = np.asarray(robot.mj_model.actuator_ctrlrange)
+    """The controller's knowledge of the robot, read off the model (an unlimited actuator: +-inf)."""
+    m = robot.mj_model
+    limited = np.asarray(m.actuator_ctrllimited, bool)
+    rng = np.where(limited[:, None], np.asarray(m.actuator_ctrlrange), [-np.inf, np.inf])
+    if limited[0] != limited[1] or not np.allclose(rng[0], rng[1]) or rng[0, 0] != -rng[0, 1]:
+        raise ValueError(f"the two wheels need the same symmetric torque limit, got {rng[:2].tolist()}")
     return Plant(geometry=robot.geometry, dt=robot.dt, ctrl_low=jnp.asarray(rng[:, 0]), ctrl_high=jnp.asarray(rng[:, 1]))
 
 
@@ -138,7 +188,7 @@ def _init(plant: Plant, params: Params, s: Sensors, load: jax.Array | None = Non
     )
 
 
-def _step(plant: Plant, params: Params, state: ControllerState, s: Sensors):
+def _step(plant: Plant, design: Design, params: Params, state: ControllerState, s: Sensors):
     """One control period of Fig. 9: observers, arm, base, DOB torques."""
     geom = plant.geometry
     q, qd, wheel = _rates(s)
@@ -155,13 +205,15 @@ def _step(plant: Plant, params: Params, state: ControllerState, s: Sensors):
     load = observers.lowpass(state.load, wrench, params.load_bandwidth, plant.dt)
 
     arm_ref = arm.reference(geom, params, q, qd, f_hat, state.x_rest)
-    base_ref = base.reference(geom, params, q, qd, wheel, s.phi_dot, load, f_hat, arm_ref.qdd_ref)
+    base_ref = base.reference(geom, params, q, qd, wheel, s.phi_dot, load, f_hat, arm_ref.qdd_ref,
+                              design.manipulability)
 
     # disturbance observer -> torques
     dob, tau_dis = observers.dob_update(state.dob, state.tau, rates, jn, params.g_dob, plant.dt)
     qdd_ref = jnp.concatenate([base_ref.wheel_qdd_ref, arm_ref.qdd_ref])
     tau_ref = observers.dob_torque(qdd_ref, jn, tau_dis)
-    tau = jnp.clip(tau_ref, plant.ctrl_low, plant.ctrl_high)
+    tau = saturate(tau_ref, plant.ctrl_low.astype(tau_ref.dtype), plant.ctrl_high.astype(tau_ref.dtype),
+                   design.saturation)
 
     new_state = state._replace(dob=dob, rob=rob, tau=tau, load=load)
     info = Info(
@@ -172,15 +224,17 @@ def _step(plant: Plant, params: Params, state: ControllerState, s: Sensors):
     return tau, new_state, info
 
 
-def make_from_plant(plant: Plant) -> Controller:
-    """The controller for a given plant."""
+def make_from_plant(plant: Plant, design: Design = Design()) -> Controller:
+    """The controller for a given plant and design."""
+    check_design(design)
     return Controller(
         init=lambda params, s, load=None: _init(plant, params, s, load),
-        step=lambda params, state, s: _step(plant, params, state, s),
+        step=lambda params, state, s: _step(plant, design, params, state, s),
         plant=plant,
+        design=design,
     )
 
 
-def make(robot: Robot) -> Controller:
+def make(robot: Robot, design: Design = Design()) -> Controller:
     """The controller of Fig. 9 for a loaded robot."""
-    return make_from_plant(plant_from_robot(robot))
+    return make_from_plant(plant_from_robot(robot), design)

@@ -15,7 +15,7 @@ class Params(NamedTuple):
     posture_kv: float = 60.0  # 1/s, eq. (23)
     wheel_kp: float = 900.0  # 1/s^2, body stabilisation Kp_(r,l), eq. (38)
     wheel_kv: float = 60.0  # 1/s, Kv_(r,l), eq. (38)
-    config_kp: float = 1.0e6  # 1/s^2 per unit of V (m), configuration control K_p^phi, eq. (34)
+    config_kp: float = 1.0e6  # rad/s^2 per unit of dV/dq5 (1/(s^2 m^4) with V = det, eq. 33), K_p^phi, eq. (34)
     config_kv: float = 90.0  # 1/s, K_v^phi, eq. (34)
     g_dob: float = 30.0  # rad/s, disturbance observer cut-off
     g_rob: float = 100.0  # rad/s, reaction torque observer cut-off
@@ -36,11 +36,17 @@ class Params(NamedTuple):
 
 
 TABLE_IV = Params()  # the paper's Table IV, as printed
-# Table IV with the one change that makes it work in this model: K_p^phi = 1e6 asks for
-# phi'' = k K_p^phi dV/dq5 ~ 2e4 rad/s^2 (dV/dq5 ~ (R^2/W) L2 ~ 0.02 m here), which saturates the
-# wheels' differential torque and throws the body over at the first switch of k; 3e3 (333x less)
-# turns the platform at ~1 rad/s. Every other gain is Table IV's.
-PAPER = TABLE_IV._replace(config_kp=3.0e3)
+# The working gains: Table IV with the configuration pair of eq. (34) lowered, the one change this
+# model needs (README, "The paper's system as printed"; `python -m twmm_jax.paper_table` shows each
+# reading and limit). With Table IV's K_p^phi = 1e6 (V = det(J' J'^T)) the reconfiguration after the
+# stop turns the platform at the wheels' torque limit; the turn drags the object past v_a, k flips
+# back to +1 and the platform chatters between the two configurations with the human's force near
+# 100 N. K_p^phi = 1e4 with K_v^phi = 60 turns it slowly enough that k stays at -1: the platform
+# reaches the hard-to-move configuration and settles (about 40 s after the stop).
+PAPER = TABLE_IV._replace(config_kp=1.0e4, config_kv=60.0)
+
+# The named starting points: the untuned fields of a tuning run or a sweep, by name.
+BASES = {"paper": PAPER, "table-iv": TABLE_IV}
 
 # Tuning bounds: (low, high) for each field, inclusive. Gains are positive; v_a and alpha stay in
 # physical ranges (walking speeds; a switch that takes 1 mm/s to 1 m/s to turn over).
@@ -123,4 +129,4 @@ def batch_size(params: Params) -> int:
     return int(values.pop())
 
 
-__all__ = ["Params", "PAPER", "TABLE_IV", "BOUNDS", "FIELDS", "validate", "from_dict", "as_arrays", "stack", "batch_size"]
+__all__ = ["BASES", "Params", "PAPER", "TABLE_IV", "BOUNDS", "FIELDS", "validate", "from_dict", "as_arrays", "stack", "batch_size"]

@@ -1,0 +1,243 @@
+"""The physics engines a closed-loop rollout can step: MJX and MuJoCo's C engine.
+
+Both are the same three pure functions, so `sim.make_rollout` runs one scan body on either:
+
+    engine = engine.make(robot, "c")
+    state = engine.rest(qpos)                         # physics state after forward kinematics (jit-able)
+    model = engine.model_for(scenario)                # the model with the scenario's hand mass
+    state = engine.step(model, state, ctrl, wrench, active)  # one timestep; wrench (force, torque) on the hand;
+                                                      # active=False may skip it (a fallen robot)
+
+- `mjx`: `mjx.step` on an `mjx.Data`. Differentiable (reverse mode needs the model's
+  opt.iterations == 1), batched by vmap, the fast engine on a GPU.
+- `c`: `mujoco.mj_step` through `jax.pure_callback` on a `CState` that carries everything the
+  step reads (time, qpos, qvel, the solver's warm start) and what the controller and the human
+  model read after it (site_xpos, cvel, subtree_com, exactly the fields of mjx.Data that
+  `robot.sense` and `robot.truth` use). Under vmap the callback gets the whole batch in one call
+  and steps it over a pool of threads, each with its own MjModel and MjData. Forward only (a
+  gradient through it is an error), the fast engine on a CPU: a physics step costs ~10 us in C
+  against ~1.3 ms for MJX on this project's 2-core CPU.
+
+The C engine's state lives in JAX arrays of the current precision: under float32 it is rounded to
+float32 between steps, as MJX's own float32 state is.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from twmm_jax import human
+from twmm_jax import robot as rb
+
+ENGINES = ("mjx", "c")
+_BAD = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+
+
+class Engine(NamedTuple):
+    """A physics engine as pure functions (see the module docstring)."""
+
+    name: str
+    rest: Callable[..., Any]  # (qpos, qvel=None) -> state after forward kinematics (traceable)
+    model_for: Callable[[human.Scenario], Any]  # scenario -> the model it steps (vmappable)
+    step: Callable[..., Any]  # (model, state, ctrl (6,), wrench (6,), active=True) -> state
+    differentiable: bool
+
+
+class CState(NamedTuple):
+    """The C engine's physics state, with the mjx.Data field names that robot.sense/truth read."""
+
+    time: jax.Array
+    qpos: jax.Array  # (nq,)
+    qvel: jax.Array  # (nv,)
+    qacc_warmstart: jax.Array  # (nv,) the constraint solver's warm start (it matters at iterations=1)
+    site_xpos: jax.Array  # (nsite, 3) from the forward pass of the last step, as in mjx.Data
+    cvel: jax.Array  # (nbody, 6)
+    subtree_com: jax.Array  # (nbody, 3)
+
+
+def make(robot: rb.Robot, name: str = "mjx", *, threads: int | None = None) -> Engine:
+    """The engine called `name` ('mjx' or 'c') for a loaded robot; threads: the C engine's pool size."""
+    if name == "mjx":
+        return _mjx_engine(robot)
+    if name == "c":
+        return _c_engine(robot, threads)
+    raise ValueError(f"unknown engine {name!r}; known: {', '.join(ENGINES)}")
+
+
+def default_name() -> str:
+    """'mjx' on an accelerator, 'c' on a CPU (where MuJoCo's C engine is ~100x faster)."""
+    return "mjx" if jax.default_backend() in ("gpu", "tpu") else "c"
+
+
+# --- MJX ----------------------------------------------------------------------------------------
+
+
+def _mjx_engine(robot: rb.Robot) -> Engine:
+    model = robot.mjx_model
+    hand = robot.idx.hand_body
+
+    def model_for(sc: human.Scenario) -> mjx.Model:
+        return model.replace(body_mass=model.body_mass.at[hand].set(human.hand_mass(sc)))
+
+    def step(m: mjx.Model, d: mjx.Data, ctrl: jax.Array, wrench: jax.Array, active=True) -> mjx.Data:
+        del active  # a vmapped step computes every item anyway
+        xfrc = jnp.zeros_like(d.xfrc_applied).at[hand].set(wrench)
+        return mjx.step(m, d.replace(ctrl=ctrl, xfrc_applied=xfrc))
+
+    return Engine("mjx", lambda qpos, qvel=None: rb.mjx_data(robot, qpos, qvel), model_for, step, True)
+
+
+# --- MuJoCo C -----------------------------------------------------------------------------------
+
+
+class _Stepper:
+    """Steps a batch of C-engine states: one MjModel and MjData per worker thread."""
+
+    def __init__(self, robot: rb.Robot, threads: int):
+        self.hand = robot.idx.hand_body
+        self.dt = float(robot.mj_model.opt.timestep)
+        self.threads = max(1, threads)
+        self.models = [copy.deepcopy(robot.mj_model) for _ in range(self.threads)]
+        self.datas = [mujoco.MjData(m) for m in self.models]
+        self._pool: ThreadPoolExecutor | None = None
+        self._lock = threading.Lock()
+
+    def pool(self) -> ThreadPoolExecutor:
+        with self._lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="twmm-c-engine")
+            return self._pool
+
+    def _run(self, k: int, lo: int, hi: int, inp: tuple, out: tuple) -> None:
+        m, d = self.models[k], self.datas[k]
+        time, qpos, qvel, warm, ctrl, force, mass, active, sane = inp
+        o_time, o_qpos, o_qvel, o_warm, o_site, o_cvel, o_com = out
+        hand = self.hand
+        # numpy views of the MjData's buffers, taken once (each attribute access builds a new view)
+        body_mass, d_qpos, d_qvel, d_warm, d_ctrl, d_xfrc = m.body_mass, d.qpos, d.qvel, d.qacc_warmstart, d.ctrl, d.xfrc_applied
+        d_site, d_cvel, d_com = d.site_xpos, d.cvel, d.subtree_com
+        step = self.dt
+        for i in range(lo, hi):
+            if not active[i] or not sane[i]:
+                o_time[i], o_qpos[i], o_qvel[i], o_warm[i] = time[i], qpos[i], qvel[i], warm[i]
+                o_site[i], o_cvel[i], o_com[i] = np.nan, np.nan, np.nan
+                if not sane[i]:
+                    o_qpos[i] = np.nan
+                continue
+            body_mass[hand] = mass[i]
+            d.time = time[i]
+            d_qpos[:] = qpos[i]
+            d_qvel[:] = qvel[i]
+            d_warm[:] = warm[i]
+            d_ctrl[:] = ctrl[i]
+            d_xfrc[hand] = force[i]
+            mujoco.mj_step(m, d)
+            o_time[i] = d.time
+            o_qpos[i] = d_qpos
+            o_qvel[i] = d_qvel
+            o_warm[i] = d_warm
+            o_site[i] = d_site
+            o_cvel[i] = d_cvel
+            o_com[i] = d_com
+            if abs(o_time[i] - time[i] - step) > 0.5 * step:  # a bad acceleration reset the data (and its time)
+                o_qpos[i] = np.nan
+                o_qvel[i] = np.nan
+
+    def sizes(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """Widths of the packed input [time, qpos, qvel, warm start, ctrl, hand wrench, hand mass, active]
+        and output [time, qpos, qvel, warm start, site_xpos, cvel, subtree_com] rows."""
+        m = self.models[0]
+        return (1, m.nq, m.nv, m.nv, m.nu, 6, 1, 1), (1, m.nq, m.nv, m.nv, 3 * m.nsite, 6 * m.nbody, 3 * m.nbody)
+
+    def __call__(self, packed: np.ndarray) -> np.ndarray:
+        """Packed input rows (any leading shape) in, packed next states out, in the input's dtype.
+
+        One array each way: pure_callback costs ~40 us per array argument on this CPU.
+        """
+        packed = np.asarray(packed)
+        lead = packed.shape[:-1]
+        n = int(np.prod(lead, dtype=int))
+        m = self.models[0]
+        w_in, w_out = self.sizes()
+        flat = packed.reshape(n, -1).astype(np.float64)
+        parts = np.split(flat, np.cumsum(w_in)[:-1], axis=1)
+        active = parts[7][:, 0] > 0.5
+        # a non-finite or huge input would make MuJoCo print a warning and reset the data: such an
+        # item comes back non-finite without a step; an inactive one comes back as it went in
+        sane = np.all(np.isfinite(flat[:, :-1]) & (np.abs(flat[:, :-1]) < 1e9), axis=1)
+        inp = (parts[0][:, 0],) + tuple(parts[1:6]) + (parts[6][:, 0], active, sane)
+        result = np.empty((n, sum(w_out)))
+        cuts = np.cumsum((0,) + w_out)
+        out = tuple(result[:, a:b] for a, b in zip(cuts[:-1], cuts[1:]))
+        out = (result[:, 0],) + out[1:4] + (out[4].reshape(n, m.nsite, 3), out[5].reshape(n, m.nbody, 6),
+                                            out[6].reshape(n, m.nbody, 3))
+        workers = min(self.threads, n)
+        if workers <= 1:
+            self._run(0, 0, n, inp, out)
+        else:
+            bounds = np.linspace(0, n, workers + 1).astype(int)
+            jobs = [self.pool().submit(self._run, k, bounds[k], bounds[k + 1], inp, out) for k in range(workers)]
+            for j in jobs:
+                j.result()
+        return result.reshape(lead + (-1,)).astype(packed.dtype)
+
+
+def _c_state_arrays(d: mujoco.MjData) -> tuple:
+    """A CState's fields of a MjData (copies)."""
+    return (np.array(d.time), np.array(d.qpos), np.array(d.qvel), np.array(d.qacc_warmstart), np.array(d.site_xpos),
+            np.array(d.cvel), np.array(d.subtree_com))
+
+
+def _c_engine(robot: rb.Robot, threads: int | None) -> Engine:
+    stepper = _Stepper(robot, threads or min(16, os.cpu_count() or 1))
+
+    m0 = robot.mj_model
+    shapes = ((), (m0.nq,), (m0.nv,), (m0.nv,), (m0.nsite, 3), (m0.nbody, 6), (m0.nbody, 3))
+
+    def forward(qpos: np.ndarray, qvel: np.ndarray) -> tuple:
+        """mj_forward of each (qpos, qvel) row: a CState's fields, in the inputs' dtype."""
+        qpos, qvel = np.asarray(qpos), np.asarray(qvel)
+        lead = qpos.shape[:-1]
+        d = mujoco.MjData(m0)
+        out = [np.empty(lead + s) for s in shapes]
+        for idx in np.ndindex(*lead):
+            d.qpos[:], d.qvel[:] = qpos[idx], qvel[idx]
+            d.time = 0.0
+            d.qacc_warmstart[:] = 0.0
+            mujoco.mj_forward(m0, d)
+            for o, value in zip(out, _c_state_arrays(d)):
+                o[idx] = value
+        return tuple(o.astype(qpos.dtype) for o in out)
+
+    def rest(qpos, qvel=None) -> CState:
+        qpos = jnp.asarray(qpos, jnp.result_type(float))
+        qvel = jnp.zeros(m0.nv, qpos.dtype) if qvel is None else jnp.asarray(qvel, qpos.dtype)
+        result = tuple(jax.ShapeDtypeStruct(s, qpos.dtype) for s in shapes)
+        return CState(*jax.pure_callback(forward, result, qpos, qvel, vmap_method="broadcast_all"))
+
+    w_in, w_out = stepper.sizes()
+    n_out = sum(w_out)
+    cuts = np.cumsum((0,) + w_out)
+
+    def step(hand_mass: jax.Array, s: CState, ctrl: jax.Array, wrench: jax.Array, active=True) -> CState:
+        dt = s.qpos.dtype
+        packed = jnp.concatenate([s.time[None], s.qpos, s.qvel, s.qacc_warmstart, ctrl.astype(dt), wrench.astype(dt),
+                                  jnp.asarray(hand_mass, dt)[None], jnp.asarray(active, dt)[None]])
+        out = jax.pure_callback(stepper, jax.ShapeDtypeStruct((n_out,), dt), packed, vmap_method="broadcast_all")
+        part = [out[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
+        return CState(part[0][0], part[1], part[2], part[3], part[4].reshape(s.site_xpos.shape),
+                      part[5].reshape(s.cvel.shape), part[6].reshape(s.subtree_com.shape))
+
+    return Engine("c", rest, human.hand_mass, step, False)
+
+
+__all__ = ["CState", "ENGINES", "Engine", "default_name", "make"]
