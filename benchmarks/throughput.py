@@ -1,8 +1,10 @@
 """python -m benchmarks.throughput: closed-loop rollout throughput and gradient cost, one table.
 
 Each row names the device, batch, horizon, precision, mode and the command. Modes:
-- forward: the closed loop (controller and human in the loop), metrics only, vmapped over a batch;
-- reverse / forward-ad: the gradient of the loss over the tunable gains, vmapped over the batch;
+- forward: the closed loop (controller and human in the loop) in MJX, metrics only, vmapped over a batch;
+- c-closed-loop: the same closed loop around MuJoCo's C engine (engine="c": the controller vmapped
+  in JAX, one callback per time step stepping the whole batch over the CPU's threads);
+- grad-reverse / grad-forward: the gradient of the loss over the tunable gains, vmapped over the batch;
 - mjx-open-loop: mjx.step alone replaying a recorded control sequence (physics only);
 - c-rollout: mujoco.rollout on all CPU threads replaying the same sequence (native MuJoCo);
 - sweep / tune: end to end at their defaults (rows/s of `sweeps run`, iterations/s of the tuner).
@@ -18,7 +20,8 @@ import time
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.throughput")
-    ap.add_argument("--batches", default="1,256,1024,4096", help="comma-separated batch sizes")
+    ap.add_argument("--batches", default="1,256,1024,4096", help="comma-separated batch sizes (MJX closed loop)")
+    ap.add_argument("--c-batches", default="", help="batch sizes for the C-engine closed loop ('' for none)")
     ap.add_argument("--grad-batches", default="256", help="batch sizes for the gradient rows ('' for none)")
     ap.add_argument("--grad-modes", default="reverse", help="comma-separated gradient modes: reverse, forward")
     ap.add_argument("--horizon", type=float, default=None, help="seconds simulated (default: the whole scenario)")
@@ -45,14 +48,13 @@ def main(argv=None) -> int:
     from twmm_jax import robot as rb
     from twmm_jax.control import params as P
 
+    from twmm_jax import devices as D
+
     robot = rb.load()
     sc = human.scenario(args.scenario)
-    n = sim.n_steps_for(robot, sc)
-    if args.horizon is not None:
-        n = min(n, int(round(args.horizon / robot.dt)))
-    n -= n % 10
+    n = sim.n_steps_for(robot, min(human.duration(sc), args.horizon or human.duration(sc)))
     device = jax.devices()[0]
-    device_name = f"{device.platform}:{getattr(device, 'device_kind', '')}"
+    device_name = D.describe([device])
 
     def peak_memory():
         stats = device.memory_stats() or {}
@@ -74,14 +76,17 @@ def main(argv=None) -> int:
         jax.block_until_ready(fn(*a))
         return first, time.perf_counter() - t0
 
-    evaluate = B.make_evaluate(robot, n, 10)
-    fwd = jax.jit(jax.vmap(evaluate, in_axes=(0, None)))
-    for b in [int(x) for x in args.batches.split(",") if x]:
-        first, run = timed(fwd, params_batch(b), sc)
-        rows.append(dict(device=device_name, batch=b, horizon_steps=n, precision=args.precision, mode="forward",
-                         compile_s=round(first - run, 2), run_s=round(run, 3), steps_per_s=b * n / run,
-                         peak_bytes=peak_memory(), command=command))
-        print(json.dumps(rows[-1]), flush=True)
+    import os
+
+    for engine, mode, batches, where in (("mjx", "forward", args.batches, device_name),
+                                         ("c", "c-closed-loop", args.c_batches, f"cpu: {os.cpu_count()} threads")):
+        fwd = jax.jit(jax.vmap(B.make_evaluate(robot, n, engine=engine), in_axes=(0, None)))
+        for b in [int(x) for x in batches.split(",") if x]:
+            first, run = timed(fwd, params_batch(b), sc)
+            rows.append(dict(device=where, batch=b, horizon_steps=n, precision=args.precision, mode=mode,
+                             compile_s=round(first - run, 2), run_s=round(run, 3), steps_per_s=b * n / run,
+                             peak_bytes=peak_memory() if engine == "mjx" else None, command=command))
+            print(json.dumps(rows[-1]), flush=True)
 
     open_batches = [int(x) for x in args.open_loop_batches.split(",") if x]
     if open_batches:
@@ -89,13 +94,15 @@ def main(argv=None) -> int:
         rows += _open_loop(robot, sc, n, open_batches, native, device_name, args.precision, command, peak_memory)
 
     names = tuple(f for f in P.FIELDS if f != "q0_weight")
-    loss = G.make_loss(robot, n, names, decimation=10)
+    loss = G.make_loss(robot, n, names)
+    one_set = jax.tree.map(lambda a: jnp.asarray(a)[None], sc)  # a set of one scenario
     for mode in [m for m in args.grad_modes.split(",") if m]:
-        grad_fn = jax.jit(jax.vmap(G.make_gradient(loss, mode), in_axes=(0, 0, None)))
+        gradient = G.make_gradient(loss, mode)
+        grad_fn = jax.jit(jax.vmap(lambda th, p: gradient(th, p, one_set)))
         for b in [int(x) for x in args.grad_batches.split(",") if x]:
             pb = params_batch(b, seed=1)
             thetas = jnp.stack([getattr(pb, f) for f in names], axis=1)
-            first, run = timed(grad_fn, thetas, pb, sc)
+            first, run = timed(grad_fn, thetas, pb)
             rows.append(dict(device=device_name, batch=b, horizon_steps=n, precision=args.precision, mode=f"grad-{mode}",
                              compile_s=round(first - run, 2), run_s=round(run, 3), steps_per_s=b * n / run,
                              peak_bytes=peak_memory(), command=command))
@@ -147,9 +154,9 @@ def _open_loop(robot, sc, n, batches, native_batches, device_name, precision, co
     from twmm_jax.control import params as P
 
     rows = []
-    trace = jax.jit(sim.make_rollout(robot, n, 1))(P.as_arrays(P.PAPER), sc)
+    trace = jax.jit(sim.make_rollout(robot, n, 1, engine="c"))(P.as_arrays(P.PAPER), sc)
     ctrl = np.asarray(trace.ctrl, float)  # (n, nu): the closed loop's torques, step by step
-    qpos0 = rb.rest_qpos(robot, payload_mass=human.OBJECT_WEIGHT / float(robot.geometry.gravity))
+    qpos0 = sim.rest_qpos(robot)
     d0 = rb.mjx_data(robot, qpos0)
     m = robot.mjx_model
 

@@ -19,7 +19,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="the dataset directory")
     r.add_argument("--rows", type=int, help="override the space's row count (not for grid)")
     r.add_argument("--horizon", type=float, help="override the seconds simulated")
-    r.add_argument("--chunk-size", type=int, default=None, help="rows per compiled call (default 4096 on a GPU, 64 on a CPU)")
+    r.add_argument("--chunk-size", type=int, default=None,
+                   help="rows per compiled call (default 4096 on a GPU, 256 with the C engine)")
+    r.add_argument("--engine", choices=("auto", "mjx", "c"), default="auto",
+                   help="physics engine: mjx, c (MuJoCo's C engine), auto (mjx on a GPU, c on a CPU)")
     r.add_argument("--devices", type=int, default=None, help="use only this many local devices")
     r.add_argument("--precision", choices=("float32", "float64"), default="float32")
     r.add_argument("--resume", action="store_true", help="continue a sweep in --out, skipping rows written")
@@ -78,11 +81,14 @@ def _run(args) -> int:
     from sweeps import run as R
 
     gpu = jax.default_backend() == "gpu"
-    chunk = args.chunk_size or (4096 if gpu else 64)
+    engine = args.engine if args.engine != "auto" else ("mjx" if gpu else "c")
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise ValueError(f"--chunk-size must be a positive number of rows, got {args.chunk_size}")
+    chunk = args.chunk_size or (4096 if engine == "mjx" else 256)
     print(f"sweep of {SP.n_rows(space)} rows ({space.design}) over {', '.join(a.name for a in space.axes)} "
-          f"on {jax.default_backend()}; chunks of {chunk}", file=sys.stderr)
+          f"on {jax.default_backend()} with the {engine} engine; chunks of {chunk}", file=sys.stderr)
     summary = R.run(space, args.out, chunk_size=chunk, devices=args.devices, resume=args.resume,
-                    precision=args.precision, progress=not args.no_progress)
+                    precision=args.precision, progress=not args.no_progress, engine=engine)
     print(f"wrote {summary['rows_written']} of {summary['rows_total']} rows to {args.out} "
           f"in {summary['seconds']:.1f} s ({summary['rows_per_s']:.3g} rows/s, compilation included)")
     return 0

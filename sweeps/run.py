@@ -1,5 +1,6 @@
-"""Run a sweep: every row of a space through one compiled, sharded, metrics-only batch function,
-chunk by chunk, each chunk a Parquet part (see dataset.py)."""
+"""Run a sweep: every row of a space through the library's batch evaluation (twmm_jax.batch:
+one compiled, sharded, metrics-only function over the scenario set), chunk by chunk, each
+chunk a Parquet part (see dataset.py), on MJX or MuJoCo's C engine."""
 from __future__ import annotations
 
 import pathlib
@@ -12,16 +13,16 @@ import numpy as np
 from sweeps import dataset
 from sweeps import space as SP
 
-METRIC_COLUMNS = ("loss", "force_rms", "force_peak", "human_work", "pitch_rms", "pitch_max", "pitch_rate_rms",
-                  "v_end", "v_moving", "phi_change", "tracking_rms")
-DECIMATION = 10
+METRIC_COLUMNS = ("loss", "force_rms", "force_peak", "human_work", "balance_rms", "balance_max", "pitch_rate_rms",
+                  "fall_margin", "lean_rms", "lean_max", "v_end", "v_moving", "v_ratio", "phi_change", "settle_time",
+                  "tracking_rms")
 
 
-def manifest(space: SP.Space, precision: str) -> dict[str, Any]:
-    """What identifies a sweep: the resolved space and the precision (the sweep id hashes both)."""
+def manifest(space: SP.Space, precision: str, engine: str) -> dict[str, Any]:
+    """What identifies a sweep: the resolved space, the precision and the engine (the id names all three)."""
     resolved = SP.to_dict(space)
-    sid = SP.sweep_id(space) if precision == "float64" else SP.sweep_id(space) + "-f32"
-    return {"sweep_id": sid, "space": resolved, "precision": precision}
+    sid = SP.sweep_id(space) + ("" if precision == "float64" else "-f32") + ("" if engine == "mjx" else f"-{engine}")
+    return {"sweep_id": sid, "space": resolved, "precision": precision, "engine": engine}
 
 
 def status_of(fell: np.ndarray, diverged: np.ndarray, finite: np.ndarray) -> np.ndarray:
@@ -30,7 +31,7 @@ def status_of(fell: np.ndarray, diverged: np.ndarray, finite: np.ndarray) -> np.
 
 
 def run(space: SP.Space, out: str | pathlib.Path, *, chunk_size: int = 1024, devices: int | None = None,
-        resume: bool = False, precision: str = "float32", progress: bool = True) -> dict[str, Any]:
+        resume: bool = False, precision: str = "float32", progress: bool = True, engine: str = "mjx") -> dict[str, Any]:
     """Evaluate every row of `space` not yet in `out`; returns a summary (rows written, time, rate).
 
     Checks everything it can before compiling: the output directory, the resume, the devices.
@@ -38,7 +39,7 @@ def run(space: SP.Space, out: str | pathlib.Path, *, chunk_size: int = 1024, dev
     out = pathlib.Path(out)
     if chunk_size < 1:
         raise ValueError(f"--chunk-size must be positive, got {chunk_size}")
-    man = manifest(space, precision)
+    man = manifest(space, precision, engine)
     dataset.prepare(out, man, resume)
 
     from twmm_jax import precision as prec
@@ -51,39 +52,37 @@ def run(space: SP.Space, out: str | pathlib.Path, *, chunk_size: int = 1024, dev
     from twmm_jax import provenance
     from twmm_jax import robot as rb
     from twmm_jax import scenarios as S
+    from twmm_jax import sim
+    from twmm_jax.control import controller as ctl
     from twmm_jax.control import params as P
 
     devs = D.local_devices(devices)
     robot = rb.load()
     scen = S.build(space.scenarios, float(robot.geometry.gravity))
-    horizon = space.horizon if space.horizon is not None else scen.duration
-    n_steps = max(DECIMATION, int(round(horizon / robot.dt)) // DECIMATION * DECIMATION)
+    n_steps = sim.n_steps_for(robot, space.horizon if space.horizon is not None else scen.duration)
 
     values = SP.values(space)
     total = SP.n_rows(space)
-    base = SP.BASES[space.base]
+    base = P.BASES[space.base]
     todo = np.setdiff1d(np.arange(total), dataset.done_rows(out))
     # several hosts: each takes every process_count-th chunk of what is left
     chunk = D.round_up(min(chunk_size, max(total, 1)), len(devs))
     chunks = [todo[i:i + chunk] for i in range(0, todo.size, chunk)]
     chunks = chunks[jax.process_index()::jax.process_count()]
     meta = {**man, "scenarios": list(scen.labels), "horizon_steps": n_steps, "dt": robot.dt,
-            "decimation": DECIMATION, **provenance.record(devs)}
+            "decimation": sim.DECIMATION, **provenance.record(devs)}
     tag = f"p{jax.process_index()}"
     if not chunks:
         print(f"sweep {man['sweep_id']}: all {total} rows are already in {out}", file=sys.stderr)
         return {"rows_written": 0, "rows_total": total, "seconds": 0.0, "rows_per_s": float("nan")}
 
-    mesh = D.batch_mesh(devs)
-    evaluate = B.make_set_evaluate(robot, n_steps, DECIMATION)
-    batched = jax.jit(jax.vmap(evaluate, in_axes=(0, None)), in_shardings=(D.batch_sharding(mesh), D.replicated(mesh)),
-                      out_shardings=D.batch_sharding(mesh))
-    scenarios = jax.device_put(scen.scenarios, D.replicated(mesh))
+    mesh = D.batch_mesh(devs) if engine == "mjx" else None  # the C engine's callback runs on the host
+    evaluate = B.make_set_evaluate(robot, n_steps, engine=engine, design=ctl.Design(**space.controller))
+    batched = B.Batched(evaluate, mesh=mesh)
     dtype = np.float64 if precision == "float64" else np.float32
 
     def params_for(rows: np.ndarray) -> P.Params:
-        padded = np.concatenate([rows, np.repeat(rows[-1:], chunk - rows.size)])  # short chunk: pad, don't recompile
-        fields = {n: (values[n][padded] if n in values else np.full(chunk, float(getattr(base, n)))) for n in P.FIELDS}
+        fields = {n: (values[n][rows] if n in values else np.full(rows.size, float(getattr(base, n)))) for n in P.FIELDS}
         return P.Params(**{n: v.astype(dtype) for n, v in fields.items()})
 
     bar = _bar(todo.size if jax.process_count() == 1 else sum(c.size for c in chunks), progress, man["sweep_id"])
@@ -92,13 +91,13 @@ def run(space: SP.Space, out: str | pathlib.Path, *, chunk_size: int = 1024, dev
     t0 = time.perf_counter()
     try:
         for rows in chunks:
-            ev = jax.device_get(batched(jax.device_put(params_for(rows), D.batch_sharding(mesh)), scenarios))
+            ev = batched(params_for(rows), scen.scenarios, chunk_size=chunk)  # a short chunk is padded, not recompiled
             n = rows.size
-            m = {name: np.asarray(getattr(ev.metrics, name))[:n].astype(np.float64) for name in METRIC_COLUMNS if name != "loss"}
-            m["loss"] = np.asarray(ev.loss)[:n].astype(np.float64)
-            fell = np.asarray(ev.metrics.fell)[:n] > 0.5
-            diverged = np.asarray(ev.metrics.diverged)[:n] > 0.5
-            finite = np.all(np.isfinite(np.stack(list(m.values()))), axis=0)
+            m = {name: np.asarray(getattr(ev.metrics, name)).astype(np.float64) for name in METRIC_COLUMNS if name != "loss"}
+            m["loss"] = np.asarray(ev.loss).astype(np.float64)
+            fell = np.asarray(ev.metrics.fell) > 0.5
+            diverged = np.asarray(ev.metrics.diverged) > 0.5
+            finite = np.all(np.isfinite(np.stack([v for k, v in m.items() if k != "settle_time"])), axis=0)
             columns = {"sweep_id": np.full(n, man["sweep_id"]), "row": rows.astype(np.int64)}
             columns.update({a.name: values[a.name][rows] for a in space.axes})
             columns.update({name: m[name] for name in METRIC_COLUMNS})
@@ -118,7 +117,7 @@ def run(space: SP.Space, out: str | pathlib.Path, *, chunk_size: int = 1024, dev
     bar.close()
     seconds = time.perf_counter() - t0
     return {"rows_written": written, "rows_total": total, "seconds": seconds, "rows_per_s": written / seconds,
-            "horizon_steps": n_steps, "device": meta["device"], "sweep_id": man["sweep_id"]}
+            "horizon_steps": n_steps, "device": meta["device"], "sweep_id": man["sweep_id"], "engine": engine}
 
 
 def _bar(total: int, enabled: bool, label: str):

@@ -14,6 +14,9 @@ A space is a TOML file (or the default below):
     scale = "log"           # linear | log
     points = 5              # grid only (default 3)
 
+    [controller]            # as the tuner's: twmm_jax.control.Design (the controller's static choices)
+    manipulability = "det"  # det | sqrt: the reading of V in eq. (33)
+
     [scenarios]             # as the tuner's: twmm_jax.scenarios.SetSpec
     names = ["paper"]
     n_random = 0
@@ -39,8 +42,7 @@ from twmm_jax.control import params as P
 
 DESIGNS = ("grid", "random", "sobol", "lhs")
 SCALES = ("linear", "log")
-BASES = {"paper": P.PAPER, "table-iv": P.TABLE_IV}
-_TOP_KEYS = {"design", "rows", "seed", "base", "horizon", "params", "scenarios"}
+_TOP_KEYS = {"design", "rows", "seed", "base", "horizon", "params", "controller", "scenarios"}
 _PARAM_KEYS = {"low", "high", "scale", "points"}
 _SCENARIO_KEYS = set(S.SetSpec._fields)
 
@@ -65,6 +67,7 @@ class Space(NamedTuple):
     base: str = "paper"
     horizon: float | None = None
     scenarios: S.SetSpec = S.SetSpec()
+    controller: dict = {}  # control.Design fields (a plain dict: the space hashes as JSON)
 
 
 # Table IV's gains, v_a and alpha. The gains span x1/2 to x2 of the working (PAPER) values on a log
@@ -76,7 +79,7 @@ _GAINS = ("posture_kp", "posture_kv", "wheel_kp", "wheel_kv", "config_kp", "conf
 def default_space(rows: int = 1024) -> Space:
     axes = [Axis(n, getattr(P.PAPER, n) / 2, getattr(P.PAPER, n) * 2, "log") for n in _GAINS]
     axes += [Axis("v_a", 0.02, 0.2, "linear"), Axis("alpha", 30.0, 3000.0, "log")]
-    return Space(axes=tuple(axes), rows=rows)
+    return Space(axes=tuple(axes), rows=rows, controller=controller_choices({}))
 
 
 def from_dict(raw: dict[str, Any]) -> Space:
@@ -94,8 +97,8 @@ def from_dict(raw: dict[str, Any]) -> Space:
     if not isinstance(seed, int):
         raise ValueError(f"seed must be an integer, got {seed!r}")
     base = raw.get("base", "paper")
-    if base not in BASES:
-        raise ValueError(f"unknown base {base!r}; known: {', '.join(BASES)}")
+    if base not in P.BASES:
+        raise ValueError(f"unknown base {base!r}; known: {', '.join(P.BASES)}")
     horizon = raw.get("horizon")
     if horizon is not None and (not isinstance(horizon, (int, float)) or not horizon > 0):
         raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
@@ -104,7 +107,20 @@ def from_dict(raw: dict[str, Any]) -> Space:
         raise ValueError("the space names no [params.<field>] to sweep")
     axes = tuple(_axis(name, spec) for name, spec in params.items())
     return Space(axes=axes, design=design, rows=rows, seed=seed, base=base,
-                 horizon=None if horizon is None else float(horizon), scenarios=scenario_spec(raw.get("scenarios", {})))
+                 horizon=None if horizon is None else float(horizon), scenarios=scenario_spec(raw.get("scenarios", {})),
+                 controller=controller_choices(raw.get("controller", {})))
+
+
+def controller_choices(raw: dict[str, Any]) -> dict:
+    """The [controller] table as control.Design fields, validated (every field filled in)."""
+    from twmm_jax.control import controller as ctl
+
+    if not isinstance(raw, dict):
+        raise ValueError("[controller] must be a table")
+    unknown = sorted(set(raw) - set(ctl.Design._fields))
+    if unknown:
+        raise ValueError(f"unknown controller key {unknown[0]!r}; known: {', '.join(ctl.Design._fields)}")
+    return ctl.check_design(ctl.Design(**raw))._asdict()
 
 
 def scenario_spec(raw: dict[str, Any]) -> S.SetSpec:
@@ -159,6 +175,7 @@ def to_dict(space: Space) -> dict[str, Any]:
     sc = space.scenarios
     out["scenarios"] = {"names": list(sc.names), "n_random": sc.n_random, "seed": sc.seed,
                         "impedance_sigma": sc.impedance_sigma, "mass_range": list(sc.mass_range)}
+    out["controller"] = controller_choices(dict(space.controller))
     return out
 
 

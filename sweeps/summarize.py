@@ -7,8 +7,8 @@ from typing import Any
 from sweeps import dataset
 
 # metric -> which way is better ("min" for every metric summarised here)
-RANKED = ("loss", "force_rms", "force_peak", "human_work", "pitch_rms", "pitch_max", "v_end", "tracking_rms")
-SENSITIVITY = ("loss", "force_rms", "pitch_max", "v_end")
+RANKED = ("loss", "force_rms", "force_peak", "human_work", "balance_rms", "pitch_rate_rms", "v_ratio", "tracking_rms")
+SENSITIVITY = ("loss", "force_rms", "balance_rms", "v_ratio")
 
 
 def summarize(out: str | pathlib.Path, *, top: int = 5) -> dict[str, Any]:
@@ -27,7 +27,7 @@ def summarize(out: str | pathlib.Path, *, top: int = 5) -> dict[str, Any]:
     if len(ok):
         per_metric = per_metric.assign(best_by=list(RANKED))
     per_metric.to_csv(dest / "best.csv", index=False)
-    front = ok.iloc[plots.pareto_front(ok["force_rms"].to_numpy(), ok["pitch_max"].to_numpy())] if len(ok) else ok
+    front = ok.iloc[plots.pareto_front(ok["force_rms"].to_numpy(), ok["balance_rms"].to_numpy())] if len(ok) else ok
     front.to_csv(dest / "pareto.csv", index=False)
     figures = [plots.sweep_pareto(df, dest / "pareto.png")]
     for p in params:
@@ -40,7 +40,7 @@ def summarize(out: str | pathlib.Path, *, top: int = 5) -> dict[str, Any]:
 
 def report(summary: dict[str, Any]) -> str:
     """A text report of summarize()'s result."""
-    cols = ["row", *summary["params"], "loss", "force_rms", "pitch_max", "v_end"]
+    cols = ["row", *summary["params"], "loss", "force_rms", "balance_rms", "v_ratio"]
     status = ", ".join(f"{k} {v}" for k, v in sorted(summary["status"].items()))
     lines = [f"sweep {summary['meta']['sweep_id']}: {summary['rows']} rows ({status}); "
              f"{summary['meta']['device']}, {summary['meta']['horizon_steps']} steps, {summary['meta']['precision']}"]
@@ -48,7 +48,7 @@ def report(summary: dict[str, Any]) -> str:
         lines += ["best rows by loss:", summary["best"][cols].to_string(index=False, float_format=lambda v: f"{v:.4g}")]
         lines += ["best row by each metric:",
                   summary["best_by_metric"][["best_by", *cols]].to_string(index=False, float_format=lambda v: f"{v:.4g}")]
-    lines.append(f"Pareto front (burden vs max |q0|): {len(summary['pareto'])} rows")
+    lines.append(f"Pareto front (burden vs balance deviation): {len(summary['pareto'])} rows")
     lines += [f"wrote {p}" for p in summary["figures"]]
     return "\n".join(lines)
 

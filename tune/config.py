@@ -17,12 +17,19 @@ compilation (every mistake a one-line ValueError naming the key or value).
     precision = "float32"
     checkpoint_every = 1
     budget = 0                   # cmaes / random: rollouts; 0: the gradient run's (iterations x starts x scenarios)
+    engine = "auto"              # forward rollouts (cmaes, random, evaluation): mjx | c | auto (c on a CPU)
+    gradient_mode = "reverse"    # reverse | forward (the gradient always runs on MJX)
+    truncate_every = 0           # stop gradients through the state every N trace rows (0: never)
 
     [bounds]                     # per tuned parameter, [low, high] (default: DEFAULT_BOUNDS)
     wheel_kp = [90.0, 9000.0]
 
     [weights]                    # cost.LossWeights fields
     burden = 1.0
+
+    [controller]                 # twmm_jax.control.Design: the controller's static choices
+    manipulability = "det"       # det | sqrt: the reading of V in eq. (33)
+    saturation = "balance_first" # balance_first | per_joint
 
     [scenarios]                  # twmm_jax.scenarios.SetSpec fields: what is trained on
     names = ["paper"]
@@ -38,13 +45,15 @@ import math
 from typing import Any
 
 from twmm_jax import cost
+from twmm_jax import engine as E
+from twmm_jax import grad as G
 from twmm_jax import scenarios as S
+from twmm_jax.control import controller as ctl
 from twmm_jax.control import params as P
 
 METHODS = ("gradient", "cmaes", "random")
 OPTIMIZERS = ("adam", "adamw", "adabelief", "lion", "rmsprop", "sgd", "nadam", "lamb")
 SCHEDULES = ("constant", "cosine")
-BASES = {"paper": P.PAPER, "table-iv": P.TABLE_IV}
 # Table IV's gains, v_a and alpha (the paper's open problem); the rest stay as they are.
 DEFAULT_PARAMS = ("posture_kp", "posture_kv", "wheel_kp", "wheel_kv", "config_kp", "config_kv", "g_dob", "g_rob",
                   "imp_m", "imp_d", "imp_k", "v_a", "alpha")
@@ -68,13 +77,14 @@ TUNE_DEFAULTS: dict[str, Any] = {
     "method": "gradient", "params": list(DEFAULT_PARAMS), "base": "paper", "optimizer": "adam",
     "learning_rate": 0.05, "schedule": "cosine", "clip_norm": 1.0, "iterations": 40, "starts": 8,
     "start_spread": 0.3, "seed": 0, "horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0,
+    "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
 }
 # What a 2-core CPU finishes in about 15 minutes (compilation included); a GPU takes the full size.
 CPU_SIZE = {"tune": {"iterations": 8, "starts": 1}, "scenarios": {"names": ["short"], "n_random": 0},
             "evaluate": {"names": ["short"], "n_random": 2}}
 GPU_SIZE = {"tune": {"iterations": 60, "starts": 8}, "scenarios": {"names": ["paper"], "n_random": 15},
             "evaluate": {"names": ["paper", "stop_and_go", "turn", "slow", "fast"], "n_random": 8}}
-SECTIONS = ("tune", "bounds", "weights", "scenarios", "evaluate")
+SECTIONS = ("tune", "bounds", "weights", "controller", "scenarios", "evaluate")
 
 
 def defaults(gpu: bool) -> dict[str, Any]:
@@ -85,6 +95,7 @@ def defaults(gpu: bool) -> dict[str, Any]:
         "tune": {**TUNE_DEFAULTS, **size["tune"]},
         "bounds": {},
         "weights": cost.LossWeights()._asdict(),
+        "controller": ctl.Design()._asdict(),
         "scenarios": {**S.SetSpec()._asdict(), **size["scenarios"]},
         "evaluate": {**held._asdict(), **size["evaluate"]},
     }
@@ -114,8 +125,13 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
         raise ValueError(f"unknown optimizer {t['optimizer']!r}; known: {', '.join(OPTIMIZERS)}")
     if t["schedule"] not in SCHEDULES:
         raise ValueError(f"unknown schedule {t['schedule']!r}; known: {', '.join(SCHEDULES)}")
-    if t["base"] not in BASES:
-        raise ValueError(f"unknown base {t['base']!r}; known: {', '.join(BASES)}")
+    if t["base"] not in P.BASES:
+        raise ValueError(f"unknown base {t['base']!r}; known: {', '.join(P.BASES)}")
+    if t["engine"] not in ("auto",) + E.ENGINES:
+        raise ValueError(f"unknown engine {t['engine']!r}; known: auto, {', '.join(E.ENGINES)}")
+    if t["gradient_mode"] not in G.MODES:
+        raise ValueError(f"unknown gradient_mode {t['gradient_mode']!r}; known: {', '.join(G.MODES)}")
+    ctl.check_design(ctl.Design(**cfg["controller"]))
     if t["precision"] not in ("float32", "float64"):
         raise ValueError(f"tune.precision must be float32 or float64, got {t['precision']!r}")
     _number(t, "learning_rate", positive=True)
@@ -125,7 +141,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     for key in ("iterations", "starts", "checkpoint_every"):
         if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 1:
             raise ValueError(f"tune.{key} must be a positive integer, got {t[key]!r}")
-    for key in ("seed", "budget"):
+    for key in ("seed", "budget", "truncate_every"):
         if not isinstance(t[key], int) or t[key] < 0:
             raise ValueError(f"tune.{key} must be a non-negative integer, got {t[key]!r}")
     names = t["params"]
@@ -143,7 +159,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
         if n not in P.FIELDS:
             raise ValueError(f"unknown parameter {n!r} in [bounds]; known: {', '.join(P.FIELDS)}")
     bounds = {}
-    base = BASES[t["base"]]
+    base = P.BASES[t["base"]]
     for n in names:
         b = cfg["bounds"].get(n, DEFAULT_BOUNDS[n])
         if not (isinstance(b, (list, tuple)) and len(b) == 2 and all(isinstance(x, (int, float)) for x in b)):
@@ -185,5 +201,5 @@ def set_spec(section: dict[str, Any]) -> S.SetSpec:
     return S.SetSpec(**{**section, "names": tuple(section["names"]), "mass_range": tuple(section["mass_range"])})
 
 
-__all__ = ["BASES", "DEFAULT_BOUNDS", "DEFAULT_PARAMS", "METHODS", "OPTIMIZERS", "SCHEDULES", "defaults", "merge",
+__all__ = ["DEFAULT_BOUNDS", "DEFAULT_PARAMS", "METHODS", "OPTIMIZERS", "SCHEDULES", "defaults", "merge",
            "resolve", "set_spec"]

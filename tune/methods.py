@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from tune.problem import AUX, Problem
+from tune import problem as PR
+from tune.problem import Problem
 
 
 def make_optimizer(t: dict[str, Any]) -> optax.GradientTransformation:
@@ -38,6 +39,21 @@ def iterations_for(method: str, t: dict[str, Any], d: int, n_scenarios: int) -> 
     return max(1, budget // (population_size(method, t, d) * n_scenarios))
 
 
+def step_fn(problem: Problem, opt: optax.GradientTransformation):
+    """One optimiser step of one start: the problem's gradient (twmm_jax.grad over the scenario
+    set), then the update; a gradient that no scenario gives finitely skips the update."""
+
+    def step(z, opt_state):
+        g = problem.gradient(z)
+        grad = jnp.where(g.finite, g.grad, 0.0)
+        updates, new_state = opt.update(grad, opt_state, z)
+        new_state = jax.tree.map(lambda a, b: jnp.where(g.finite, a, b), new_state, opt_state)
+        aux = {**PR.record(g.evaluation), "dropped": g.dropped}
+        return jnp.where(g.finite, optax.apply_updates(z, updates), z), new_state, g.loss, aux, jnp.linalg.norm(grad), g.finite
+
+    return step
+
+
 class Gradient:
     """optax over a population of starts; one jitted, vmapped step (loss, aux, gradient, update)."""
 
@@ -45,17 +61,7 @@ class Gradient:
         self.opt = make_optimizer(t)
         self.t = t
         self.sharding = sharding
-        opt = self.opt
-
-        def step(z, opt_state):
-            (loss, aux), g = jax.value_and_grad(problem.loss_and_aux, has_aux=True)(z)
-            finite = jnp.all(jnp.isfinite(g)) & jnp.isfinite(loss)
-            g = jnp.where(finite, g, 0.0)  # a non-finite gradient skips the update (recorded)
-            updates, new_state = opt.update(g, opt_state, z)
-            new_state = jax.tree.map(lambda a, b: jnp.where(finite, a, b), new_state, opt_state)
-            return jnp.where(finite, optax.apply_updates(z, updates), z), new_state, loss, aux, jnp.linalg.norm(g), finite
-
-        self.step = jax.jit(jax.vmap(step))
+        self.step = jax.jit(jax.vmap(step_fn(problem, self.opt)))
         self.problem = problem
 
     def init(self, rng: np.random.Generator) -> dict[str, Any]:
@@ -82,7 +88,7 @@ class _BlackBox:
         self.t = t
         self.sharding = sharding
         self.lam = population_size(self.name, t, problem.z0.size)
-        self.fwd = jax.jit(jax.vmap(problem.loss_and_aux))
+        self.fwd = jax.jit(jax.vmap(lambda z: _loss_and_aux(problem, z)))
 
     def evaluate(self, z: np.ndarray):
         zj = jnp.asarray(z, jnp.result_type(float))
@@ -91,6 +97,12 @@ class _BlackBox:
         loss, aux = jax.device_get(self.fwd(zj))
         finite = np.isfinite(loss)
         return loss, aux, np.full(z.shape[0], np.nan), finite
+
+
+def _loss_and_aux(problem: Problem, z: jax.Array):
+    """The forward loss over the set and what the history records (the problem's engine)."""
+    ev = problem.evaluate(z)
+    return ev.loss, {**PR.record(ev), "dropped": jnp.zeros((), jnp.int32)}
 
 
 class CMAES(_BlackBox):
@@ -140,7 +152,7 @@ def rows(method: str, iteration: int, problem: Problem, z, loss, aux, gnorm, fin
         r = {"method": method, "iteration": iteration, "start": i}
         r.update({n: float(theta[i, j]) for j, n in enumerate(problem.names)})
         r["loss"] = float(loss[i])
-        r.update({k: float(np.asarray(aux[k])[i]) for k in AUX})
+        r.update({k: float(np.asarray(v)[i]) for k, v in aux.items()})
         r.update({"grad_norm": float(gnorm[i]), "finite": bool(finite[i]), "iter_s": iter_s, "elapsed_s": elapsed,
                   "rollouts": rollouts})
         out.append(r)

@@ -62,7 +62,7 @@ def parser() -> argparse.ArgumentParser:
     for key, default in base["tune"].items():
         ap.add_argument(f"--{key.replace('_', '-')}", dest=f"tune.{key}", type=_flag_type(default), default=None,
                         help=f"[tune] {key} (default {default!r} on a CPU)")
-    for section in ("weights", "scenarios", "evaluate"):
+    for section in ("weights", "controller", "scenarios", "evaluate"):
         for key, default in base[section].items():
             ap.add_argument(f"--{section}.{key}", dest=f"{section}.{key}", type=_flag_type(default), default=None,
                             help=f"[{section}] {key}")
@@ -131,6 +131,8 @@ def run(args) -> int:
             raise ValueError("--out DIR is required (or --resume DIR)")
         gpu = _device_is_gpu()
         cfg = configuration(args, gpu)
+        if cfg["tune"]["engine"] == "auto":  # resolved once, and written: a resumed run keeps it
+            cfg["tune"]["engine"] = "mjx" if gpu else "c"
         out = pathlib.Path(args.out)
         if (out / CK.CHECKPOINT).exists():
             raise ValueError(f"{out} already holds a tuning run; continue it with --resume {out} or choose another --out")
@@ -169,8 +171,9 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     sharding = D.batch_sharding(D.batch_mesh(devs)) if len(devs) > 1 and lam % len(devs) == 0 else None
     opt = M.METHODS[method](problem, t, sharding)
     total = M.iterations_for(method, t, d, n_sc)
+    engine = "mjx (gradient)" if method == "gradient" else f"{problem.engine} engine"
     print(f"tune.optimize: {method} over {d} parameters, {lam} candidates x {n_sc} scenarios x {problem.n_steps} steps, "
-          f"{total} iterations, on {D.describe(devs)} ({jax.default_backend()}, {t['precision']})", file=sys.stderr)
+          f"{total} iterations, on {D.describe(devs)} ({jax.default_backend()}, {t['precision']}, {engine})", file=sys.stderr)
     if state is None:
         rng = np.random.default_rng(t["seed"])
         state = {"iteration": 0, "method": method, "search": opt.init(rng), "history": [], "elapsed": 0.0}
@@ -180,6 +183,8 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     bar = tqdm(total=total, initial=state["iteration"], unit="it", disable=args.no_progress, file=sys.stderr,
                dynamic_ncols=True, desc=method)
     best = min((r["loss"] for r in state["history"] if r["finite"] and r["fell"] < 0.5), default=np.inf)
+    skipped = sum(1 for r in state["history"] if not r["finite"])
+    dropped = sum(int(r["dropped"]) for r in state["history"])
     stop_at = total if args.stop_after is None else min(total, args.stop_after)
     while state["iteration"] < stop_at:
         t0 = time.perf_counter()
@@ -193,14 +198,24 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
         ok = np.asarray(finite) & (np.asarray(aux["fell"]) < 0.5)
         if ok.any():
             best = min(best, float(np.min(np.asarray(loss)[ok])))
+        if method == "gradient":
+            skipped += int(np.sum(~np.asarray(finite)))
+            dropped += int(np.sum(aux["dropped"]))
         j = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
         bar.update(1)
-        bar.set_postfix(loss=f"{float(loss[j]):.4g}", best=f"{best:.4g}", burden=f"{float(aux['force_rms'][j]):.3g}N",
-                        pitch=f"{float(aux['pitch_max'][j]):.3g}", gnorm=f"{float(gnorm[j]):.3g}")
+        post = dict(loss=f"{float(loss[j]):.4g}", best=f"{best:.4g}", burden=f"{float(aux['force_rms'][j]):.3g}N",
+                    balance=f"{float(aux['balance_rms'][j]):.3g}", falls=int(np.sum(np.asarray(aux["fell"]) > 0.5)))
+        if method == "gradient":
+            post.update(gnorm=f"{float(gnorm[j]):.3g}", skipped=skipped, dropped=dropped)
+        bar.set_postfix(**post)
         if state["iteration"] % t["checkpoint_every"] == 0 or state["iteration"] == total:
             CK.save(out, state)
     bar.close()
     CK.save(out, state)
+    if method == "gradient":
+        updates = sum(1 for r in state["history"])
+        print(f"{skipped} of {updates} updates skipped for a gradient no scenario gave finitely; "
+              f"{dropped} scenario gradients left out of their set's mean as non-finite", file=sys.stderr)
     if state["iteration"] < total:
         print(f"stopped after {state['iteration']} of {total} iterations; continue with --resume {out}", file=sys.stderr)
         return 0

@@ -1,8 +1,9 @@
-"""The tuning problem: the loss of a parameter vector z averaged over a scenario set, its
-gradient, and the metrics that the history records (pure functions; vmapped over starts)."""
+"""The tuning problem: the loss of a vector z of tuned coordinates over a scenario set, its
+gradient (twmm_jax.grad's, composed with tune.transform's coordinates) and its forward
+evaluation on either engine (twmm_jax.batch's), both recording the same metrics."""
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -10,14 +11,18 @@ import numpy as np
 
 from tune import config as C
 from tune import transform as T
+from twmm_jax import batch as B
 from twmm_jax import cost, sim
+from twmm_jax import grad as G
 from twmm_jax import robot as rb
 from twmm_jax import scenarios as S
+from twmm_jax.control import controller as ctl
 from twmm_jax.control import params as P
 
-DECIMATION = 10
-# recorded per candidate, beside the loss (means over the scenarios; pitch_max and fell the worst)
-AUX = ("burden", "stability", "configuration", "fall", "force_rms", "pitch_max", "v_end", "fell")
+# recorded per candidate beside the loss (over the scenarios as batch.aggregate reduces them)
+METRICS = ("force_rms", "force_peak", "balance_rms", "pitch_rate_rms", "fall_margin", "lean_max", "v_ratio",
+           "settle_time", "fell")
+TERMS = ("burden", "peak", "stability", "configuration", "fall")
 
 
 class Problem(NamedTuple):
@@ -28,46 +33,14 @@ class Problem(NamedTuple):
     z0: np.ndarray  # the start (the base's values) in transformed coordinates
     scenarios: S.ScenarioSet
     n_steps: int
-    loss_and_aux: Any  # z -> (loss, {AUX})
-    dt: float
+    gradient: Callable  # z -> grad.Gradient over the set (MJX)
+    evaluate: Callable  # z -> batch.Evaluation over the set (the configured engine)
+    engine: str
 
 
-def n_steps_for(robot: rb.Robot, horizon: float, scen: S.ScenarioSet) -> int:
-    seconds = horizon if horizon > 0 else scen.duration
-    return max(DECIMATION, int(round(seconds / robot.dt)) // DECIMATION * DECIMATION)
-
-
-def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios") -> Problem:
-    """The problem a resolved configuration describes, on its training (or any SetSpec) section."""
-    t = cfg["tune"]
-    names = tuple(t["params"])
-    low = np.array([cfg["bounds"][n][0] for n in names])
-    high = np.array([cfg["bounds"][n][1] for n in names])
-    base = P.as_arrays(C.BASES[t["base"]])
-    z0 = T.to_z(np.array([float(getattr(base, n)) for n in names]), low, high)
-    scen = S.build(C.set_spec(cfg[section]), float(robot.geometry.gravity))
-    n_steps = n_steps_for(robot, t["horizon"], scen)
-    weights = cost.LossWeights(**cfg["weights"])
-    rollout = sim.make_rollout(robot, n_steps, DECIMATION, checkpoint=True)
-    dt = robot.dt * DECIMATION
-    lo, hi = jnp.asarray(low), jnp.asarray(high)
-
-    def one(params: P.Params, sc) -> tuple[jax.Array, dict]:
-        trace = rollout(params, sc)
-        terms = cost.loss_terms(trace, weights)
-        m = cost.metrics(trace, dt)
-        return cost.loss(trace, weights), {**terms, "force_rms": m.force_rms, "pitch_max": m.pitch_max,
-                                           "v_end": m.v_end, "fell": m.fell}
-
-    def loss_and_aux(z: jax.Array):
-        theta = T.to_params(z, lo.astype(z.dtype), hi.astype(z.dtype))
-        params = base._replace(**{n: theta[i] for i, n in enumerate(names)})
-        losses, aux = jax.vmap(one, in_axes=(None, 0))(params, scen.scenarios)
-        worst = {"pitch_max", "fell"}
-        aux = {k: (jnp.max(v) if k in worst else jnp.mean(v)) for k, v in aux.items()}
-        return jnp.mean(losses), aux
-
-    return Problem(names, low, high, base, z0, scen, n_steps, loss_and_aux, dt)
+def to_theta(problem: Problem, z: jax.Array) -> jax.Array:
+    """The tuned parameters' values of z (jnp)."""
+    return T.to_params(z, jnp.asarray(problem.low, z.dtype), jnp.asarray(problem.high, z.dtype))
 
 
 def theta_of(problem: Problem, z: np.ndarray) -> np.ndarray:
@@ -75,4 +48,44 @@ def theta_of(problem: Problem, z: np.ndarray) -> np.ndarray:
     return np.asarray(T.to_params(jnp.asarray(z), jnp.asarray(problem.low), jnp.asarray(problem.high)))
 
 
-__all__ = ["AUX", "Problem", "build", "n_steps_for", "theta_of"]
+def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scenarios: S.ScenarioSet | None = None
+          ) -> Problem:
+    """The problem a resolved configuration describes, on its training (or any SetSpec) section, or
+    on an explicit scenario set."""
+    t = cfg["tune"]
+    names = tuple(t["params"])
+    low = np.array([cfg["bounds"][n][0] for n in names])
+    high = np.array([cfg["bounds"][n][1] for n in names])
+    base = P.as_arrays(P.BASES[t["base"]])
+    z0 = T.to_z(np.array([float(getattr(base, n)) for n in names]), low, high)
+    scen = scenarios if scenarios is not None else S.build(C.set_spec(cfg[section]), float(robot.geometry.gravity))
+    n_steps = sim.n_steps_for(robot, t["horizon"] if t["horizon"] > 0 else scen.duration)
+    weights = cost.LossWeights(**cfg["weights"])
+    design = ctl.Design(**cfg["controller"])
+    lo, hi = jnp.asarray(low), jnp.asarray(high)
+
+    def z_to_theta(z):
+        return T.to_params(z, lo.astype(z.dtype), hi.astype(z.dtype))
+
+    loss = G.make_loss(robot, n_steps, names, weights=weights, design=design, truncate_every=t["truncate_every"] or None)
+    gradient_theta = G.make_gradient(lambda z, b, sc: loss(z_to_theta(z), b, sc), t["gradient_mode"])
+
+    def gradient(z: jax.Array) -> G.Gradient:
+        return gradient_theta(z, base, scen.scenarios)
+
+    set_evaluate = B.make_set_evaluate(robot, n_steps, weights=weights, engine=t["engine"], design=design)
+
+    def evaluate(z: jax.Array) -> B.Evaluation:
+        return set_evaluate(G.with_values(base, names, z_to_theta(z)), scen.scenarios)
+
+    return Problem(names, low, high, base, z0, scen, n_steps, gradient, evaluate, t["engine"])
+
+
+def record(ev: B.Evaluation) -> dict[str, Any]:
+    """What the history keeps of an Evaluation (batched leaves stay batched)."""
+    out = {name: getattr(ev.metrics, name) for name in METRICS}
+    out.update({f"term_{name}": ev.terms[name] for name in TERMS})
+    return out
+
+
+__all__ = ["METRICS", "Problem", "TERMS", "build", "record", "theta_of", "to_theta"]

@@ -22,7 +22,7 @@ def best_row(history: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def tuned_params(cfg: dict[str, Any], best: dict[str, Any]) -> P.Params:
-    return C.BASES[cfg["tune"]["base"]]._replace(**{n: best[n] for n in cfg["tune"]["params"]})
+    return P.BASES[cfg["tune"]["base"]]._replace(**{n: best[n] for n in cfg["tune"]["params"]})
 
 
 def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[str, Any]], robot) -> dict[str, Any]:
@@ -31,7 +31,7 @@ def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[s
     names = cfg["tune"]["params"]
     summary = {
         "method": cfg["tune"]["method"],
-        "best": {k: best[k] for k in ("iteration", "start", "loss", "force_rms", "pitch_max", "v_end", "fell", "rollouts")},
+        "best": {k: best[k] for k in ("iteration", "start", "loss", "force_rms", "force_peak", "balance_rms", "v_ratio", "fell", "rollouts")},
         "tuned": {n: float(getattr(tuned, n)) for n in names},
         "table_iv": {n: float(getattr(P.TABLE_IV, n)) for n in names},
         "paper": {n: float(getattr(P.PAPER, n)) for n in names},
@@ -40,7 +40,7 @@ def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[s
     }
     (out / BEST).write_text(json.dumps(summary, indent=1))
     loss_curves(history, out / "loss_curves.png")
-    paper_vs_tuned(robot, tuned, out / "paper_vs_tuned.png", horizon=cfg["tune"]["horizon"])
+    paper_vs_tuned(robot, tuned, out / "paper_vs_tuned.png", horizon=cfg["tune"]["horizon"], engine=cfg["tune"]["engine"])
     return summary
 
 
@@ -82,27 +82,29 @@ def loss_curves(history: list[dict[str, Any]], path: pathlib.Path) -> pathlib.Pa
     return plots._save(fig, path)
 
 
-def paper_vs_tuned(robot, tuned: P.Params, path: pathlib.Path, horizon: float = 0.0) -> pathlib.Path:
-    """Human force, body pitch, V and k on the paper's scenario, with the paper's gains and tuned
-    (its first `horizon` seconds if > 0: the horizon a run trained on)."""
+def paper_vs_tuned(robot, tuned: P.Params, path: pathlib.Path, horizon: float = 0.0, engine: str = "c") -> pathlib.Path:
+    """Human force, balance deviation, V and k on the paper's scenario (its first `horizon` seconds
+    if > 0: the horizon a run trained on), with the working paper gains and the tuned ones (one
+    batch of two on `engine`)."""
     import jax
 
     from twmm_jax import human, plots, sim
 
     sc = human.scenario("paper")
-    n = sim.n_steps_for(robot, sc) if horizon <= 0 else int(round(horizon / robot.dt))
-    rollout = jax.jit(sim.make_rollout(robot, max(10, n // 10 * 10), 10))
-    runs = {"paper gains": rollout(P.as_arrays(P.PAPER), sc), "tuned": rollout(P.as_arrays(tuned), sc)}
+    n = sim.n_steps_for(robot, horizon if horizon > 0 else human.duration(sc))
+    rollout = jax.jit(jax.vmap(sim.make_rollout(robot, n, engine=engine), in_axes=(0, None)))
+    both = rollout(P.stack([P.PAPER, tuned]), sc)
+    runs = {"paper gains": jax.tree.map(lambda a: a[0], both), "tuned": jax.tree.map(lambda a: a[1], both)}
     plt = plots.plt
     fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
     for label, tr in runs.items():
         tr = jax.tree.map(np.asarray, tr)
         style = "--" if label == "paper gains" else "-"
         axes[0].plot(tr.t, np.linalg.norm(tr.f_hum[:, :2], axis=1), style, label=label)
-        axes[1].plot(tr.t, tr.q0, style)
+        axes[1].plot(tr.t, tr.q0 - tr.q0_cmd, style)
         axes[2].plot(tr.t, tr.manipulability, style)
         axes[3].plot(tr.t, tr.k, style)
-    for ax, name in zip(axes, ("|F_hum| [N]", "q0 [rad]", "V [m]", "k")):
+    for ax, name in zip(axes, ("|F_hum| [N]", "q0 - q0_cmd [rad]", "V", "k")):
         ax.set_ylabel(name)
     axes[0].legend()
     axes[-1].set_xlabel("t [s]")

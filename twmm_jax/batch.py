@@ -1,8 +1,16 @@
 """The batch edge: many parameter sets (and scenarios) at once under vmap, in chunks through one
-compiled function, returning metrics only (large batches) or whole traces (small ones)."""
+compiled function, returning metrics only (large batches) or whole traces (small ones).
+
+    evaluate = batch.make_set_evaluate(robot, n_steps, engine="c")        # (params, scenario set) -> Evaluation
+    run = batch.Batched(evaluate)                                          # compiled once, memoised
+    out = run(params_batch, scenarios, chunk_size=256)                     # numpy, one row per item
+
+Every CLI (the sweeps, the tuner's black-box methods, tune.evaluate, the benchmarks) evaluates
+through these functions, on either engine.
+"""
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -10,96 +18,123 @@ import numpy as np
 
 from twmm_jax import cost, human, sim
 from twmm_jax import robot as rb
+from twmm_jax.control import controller as ctl
 from twmm_jax.control import params as P
 
 
 class Evaluation(NamedTuple):
-    """Metrics and loss of one rollout (batched: a leading axis on every leaf)."""
+    """Metrics, loss and loss terms of one rollout (batched: a leading axis on every leaf)."""
 
     metrics: cost.Metrics
     loss: jax.Array
+    terms: dict  # cost.loss_terms
 
 
 def make_evaluate(
-    robot: rb.Robot, n_steps: int, decimation: int = 10, weights: cost.LossWeights = cost.LossWeights(), **rollout_kw
+    robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, weights: cost.LossWeights = cost.LossWeights(),
+    *, engine: str = "mjx", design: ctl.Design = ctl.Design(), **rollout_kw,
 ) -> Callable[[P.Params, human.Scenario], Evaluation]:
     """A pure evaluate(params, scenario) -> Evaluation: a rollout reduced to its metrics and loss."""
-    rollout = sim.make_rollout(robot, n_steps, decimation, **rollout_kw)
+    rollout = sim.make_rollout(robot, n_steps, decimation, engine=engine, controller=ctl.make(robot, design), **rollout_kw)
     dt = robot.dt * decimation
 
-    def evaluate(params: P.Params, sc: human.Scenario) -> Evaluation:
-        trace = rollout(params, sc)
-        return Evaluation(metrics=cost.metrics(trace, dt), loss=cost.loss(trace, weights))
+    def evaluate(params: P.Params, sc: human.Scenario, state0: Any = None) -> Evaluation:
+        trace = rollout(params, sc, state0)
+        terms = cost.loss_terms(trace, weights)
+        return Evaluation(metrics=cost.metrics(trace, dt), loss=cost.combine(terms, weights), terms=terms)
 
+    evaluate.engine = rollout.engine
     return evaluate
 
 
 # Over a scenario set: the worst case for the extremes, the mean for everything else.
-_WORST = ("force_peak", "pitch_max", "fell", "diverged")
+WORST = ("force_peak", "balance_max", "lean_max", "fell", "diverged", "settle_time")
+BEST = ("fall_margin",)
 
 
 def aggregate(ev: Evaluation) -> Evaluation:
-    """One Evaluation from a scenario axis (the leading one): max of the extremes and the flags,
-    the mean of every other metric and of the loss."""
-    metrics = cost.Metrics(**{
-        name: (jnp.max if name in _WORST else jnp.mean)(getattr(ev.metrics, name), axis=0)
-        for name in cost.Metrics._fields
-    })
-    return Evaluation(metrics=metrics, loss=jnp.mean(ev.loss, axis=0))
+    """One Evaluation from a scenario axis (the leading one): the worst of the extremes and the
+    flags (max; min for the fall margin), the mean of every other metric, of the loss and its terms."""
+    def reduce(name, value):
+        return (jnp.max if name in WORST else jnp.min if name in BEST else jnp.mean)(value, axis=0)
+
+    metrics = cost.Metrics(**{n: reduce(n, getattr(ev.metrics, n)) for n in cost.Metrics._fields})
+    return Evaluation(metrics=metrics, loss=jnp.mean(ev.loss, axis=0), terms=jax.tree.map(lambda a: jnp.mean(a, 0), ev.terms))
 
 
 def make_set_evaluate(
-    robot: rb.Robot, n_steps: int, decimation: int = 10, weights: cost.LossWeights = cost.LossWeights(), **rollout_kw
+    robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, weights: cost.LossWeights = cost.LossWeights(),
+    **kw,
 ) -> Callable[[P.Params, human.Scenario], Evaluation]:
     """evaluate(params, scenarios): make_evaluate's over a stacked scenario set, then aggregate()."""
-    one = make_evaluate(robot, n_steps, decimation, weights, **rollout_kw)
+    one = make_evaluate(robot, n_steps, decimation, weights, **kw)
 
     def evaluate(params: P.Params, scenarios: human.Scenario) -> Evaluation:
         return aggregate(jax.vmap(one, in_axes=(None, 0))(params, scenarios))
 
+    evaluate.engine = one.engine
     return evaluate
 
 
-def _pad(tree, size: int):
+def pad(tree, size: int):
     """Pad every leaf's leading axis to `size` by repeating its last row."""
-    def pad(a):
+    def grow(a):
         n = a.shape[0]
-        if n == size:
-            return a
-        return jnp.concatenate([a, jnp.repeat(a[-1:], size - n, axis=0)])
-    return jax.tree.map(pad, tree)
+        return a if n == size else jnp.concatenate([a, jnp.repeat(a[-1:], size - n, axis=0)])
+    return jax.tree.map(grow, tree)
 
 
-def evaluate_batch(
-    fn: Callable, params: P.Params, sc: human.Scenario, *, chunk_size: int = 1024, scenario_batched: bool = False,
-    progress: Callable[[int, int], None] | None = None,
-):
-    """Evaluate a batch of Params (and optionally of scenarios) in chunks through one compiled vmap.
+class Batched:
+    """fn vmapped over a leading batch of Params (and optionally of scenarios), jitted once.
 
-    Args:
-      fn: an unbatched fn(params, scenario) -> pytree (make_evaluate's, or a rollout for traces).
-      params: a batched Params (leading axis B on every field).
-      sc: a Scenario, shared by all items, or batched like params if scenario_batched.
-      chunk_size: items per compiled call; the last, short chunk is padded, not recompiled.
-      progress: called with (done, total) after each chunk (outside jit).
-
-    Returns:
-      fn's output for every item, as numpy arrays with a leading axis B.
+    Calls in chunks of one size (the last padded, not recompiled); with a device mesh the chunk's
+    items are sharded over its devices (a chunk is rounded up to a multiple of their number).
     """
-    total = P.batch_size(params)
-    if scenario_batched:
-        sizes = {np.shape(leaf)[0] for leaf in jax.tree.leaves(sc)}
-        if sizes != {total}:
-            raise ValueError(f"scenario batch has leading sizes {sorted(sizes)}, the Params batch {total}")
-    chunk_size = max(1, min(chunk_size, total))
-    batched = jax.jit(jax.vmap(fn, in_axes=(0, 0 if scenario_batched else None)))
-    outs = []
-    for start in range(0, total, chunk_size):
-        stop = min(start + chunk_size, total)
-        p = _pad(jax.tree.map(lambda a: jnp.asarray(a)[start:stop], params), chunk_size)
-        s = _pad(jax.tree.map(lambda a: jnp.asarray(a)[start:stop], sc), chunk_size) if scenario_batched else sc
-        out = jax.tree.map(lambda a: np.asarray(a)[: stop - start], batched(p, s))
-        outs.append(out)
-        if progress is not None:
-            progress(stop, total)
-    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+
+    def __init__(self, fn: Callable, *, scenario_batched: bool = False, mesh=None):
+        self.scenario_batched = scenario_batched
+        self.mesh = mesh
+        vm = jax.vmap(fn, in_axes=(0, 0 if scenario_batched else None))
+        if mesh is None:
+            self.compiled = jax.jit(vm)
+        else:
+            from twmm_jax import devices as D
+
+            shard, rep = D.batch_sharding(mesh), D.replicated(mesh)
+            self.compiled = jax.jit(vm, in_shardings=(shard, shard if scenario_batched else rep), out_shardings=shard)
+
+    def _devices(self) -> int:
+        return 1 if self.mesh is None else int(self.mesh.devices.size)
+
+    def __call__(self, params: P.Params, sc: human.Scenario, *, chunk_size: int = 1024,
+                 progress: Callable[[int, int], None] | None = None):
+        """fn's output for every item of `params`, as numpy arrays with a leading axis B.
+
+        Args:
+          params: a batched Params (leading axis B on every field).
+          sc: a Scenario (or stacked scenario set) shared by all items, or batched like params.
+          chunk_size: items per compiled call (>= 1).
+          progress: called with (done, total) after each chunk (outside jit).
+        """
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive number of items, got {chunk_size}")
+        total = P.batch_size(params)
+        if self.scenario_batched:
+            sizes = {np.shape(leaf)[0] for leaf in jax.tree.leaves(sc)}
+            if sizes != {total}:
+                raise ValueError(f"scenario batch has leading sizes {sorted(sizes)}, the Params batch {total}")
+        n_dev = self._devices()
+        chunk = -(-min(chunk_size, total) // n_dev) * n_dev
+        outs = []
+        for start in range(0, total, chunk):
+            stop = min(start + chunk, total)
+            p = pad(jax.tree.map(lambda a: jnp.asarray(a)[start:stop], params), chunk)
+            s = pad(jax.tree.map(lambda a: jnp.asarray(a)[start:stop], sc), chunk) if self.scenario_batched else sc
+            out = jax.device_get(self.compiled(p, s))
+            outs.append(jax.tree.map(lambda a: np.asarray(a)[: stop - start], out))
+            if progress is not None:
+                progress(stop, total)
+        return jax.tree.map(lambda *a: np.concatenate(a), *outs)
+
+
+__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "make_evaluate", "make_set_evaluate", "pad"]

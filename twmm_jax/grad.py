@@ -1,27 +1,41 @@
 """Gradients of the scalar loss with respect to a named subset of Params, through the whole
-closed-loop rollout, in forward mode (jax.jacfwd: no per-step memory) or reverse mode
-(jax.grad over a checkpointed scan; needs the model's opt.iterations == 1)."""
+closed-loop MJX rollout, over a scenario set: reverse mode (the default: jax.grad over a
+checkpointed scan; needs the model's opt.iterations == 1) or forward mode (a jax.jvp per tuned
+parameter, no memory per step).
+
+    loss = grad.make_loss(robot, n_steps, names)                   # one scenario: (value, Evaluation)
+    gradient = jax.jit(grad.make_gradient(loss, "reverse"))
+    g = gradient(theta, base, scenarios)                           # scenarios: a stacked set (axis S)
+
+The gradient of a set is the mean of its scenarios' gradients. A scenario whose gradient is not
+finite (a diverged rollout, an overflow) is left out of that mean rather than poisoning it, and
+counted (Gradient.dropped); `finite` is False only when no scenario is left.
+This is the gradient the tuner runs (tune/problem.py composes it with its coordinates).
+"""
 from __future__ import annotations
 
 from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from twmm_jax import batch as B
 from twmm_jax import cost, human, sim
 from twmm_jax import robot as rb
+from twmm_jax.control import controller as ctl
 from twmm_jax.control import params as P
 
-MODES = ("forward", "reverse")
+MODES = ("reverse", "forward")
 
 
 class Gradient(NamedTuple):
-    """Loss and its gradient with respect to the tunable fields, in their order."""
+    """Loss and its gradient over a scenario set, with respect to the tunable vector."""
 
-    loss: jax.Array
-    grad: jax.Array  # (n_tunable,)
-    finite: jax.Array  # bool: every entry of grad is finite
+    loss: jax.Array  # mean over the scenarios
+    grad: jax.Array  # (n,) mean over the scenarios whose gradient is finite
+    finite: jax.Array  # bool: at least one scenario's gradient is finite (grad is then finite)
+    dropped: jax.Array  # int: scenarios left out of the mean for a non-finite gradient
+    evaluation: B.Evaluation  # aggregated over the set (batch.aggregate)
 
 
 def check_tunable(names: Sequence[str]) -> tuple[str, ...]:
@@ -49,47 +63,54 @@ def values_of(params: P.Params, names: Sequence[str]) -> jax.Array:
 
 
 def make_loss(
-    robot: rb.Robot, n_steps: int, names: Sequence[str], *, decimation: int = 10,
-    weights: cost.LossWeights = cost.LossWeights(), checkpoint: bool = True, truncate_every: int | None = None,
-) -> Callable[[jax.Array, P.Params, human.Scenario], jax.Array]:
-    """loss(theta, base, scenario): the scalar loss of a rollout with the tunable fields set to theta."""
+    robot: rb.Robot, n_steps: int, names: Sequence[str], *, decimation: int = sim.DECIMATION,
+    weights: cost.LossWeights = cost.LossWeights(), design: ctl.Design = ctl.Design(), checkpoint: bool = True,
+    truncate_every: int | None = None,
+) -> Callable[[jax.Array, P.Params, human.Scenario], tuple[jax.Array, B.Evaluation]]:
+    """loss(theta, base, scenario) -> (loss, Evaluation) of one MJX rollout, the tunable fields set to theta."""
     names = check_tunable(names)
-    rollout = sim.make_rollout(robot, n_steps, decimation, checkpoint=checkpoint, truncate_every=truncate_every)
+    evaluate = B.make_evaluate(robot, n_steps, decimation, weights, engine="mjx", design=design,
+                               checkpoint=checkpoint, truncate_every=truncate_every)
 
-    def loss(theta: jax.Array, base: P.Params, sc: human.Scenario) -> jax.Array:
-        return cost.loss(rollout(with_values(base, names, theta), sc), weights)
+    def loss(theta: jax.Array, base: P.Params, sc: human.Scenario) -> tuple[jax.Array, B.Evaluation]:
+        ev = evaluate(with_values(base, names, theta), sc)
+        return ev.loss, ev
 
     return loss
 
 
-def make_gradient(loss: Callable, mode: str = "forward") -> Callable[[jax.Array, P.Params, human.Scenario], Gradient]:
-    """gradient(theta, base, scenario) -> Gradient, in forward (jvp per direction) or reverse mode."""
+def set_loss(loss: Callable) -> Callable[[jax.Array, P.Params, human.Scenario], jax.Array]:
+    """The scalar mean of `loss` over a stacked scenario set (what make_gradient differentiates)."""
+    def value(theta, base, scenarios):
+        losses, _ = jax.vmap(loss, in_axes=(None, None, 0))(theta, base, scenarios)
+        return jnp.mean(losses)
+
+    return value
+
+
+def make_gradient(loss: Callable, mode: str = "reverse") -> Callable[[jax.Array, P.Params, human.Scenario], Gradient]:
+    """gradient(theta, base, scenarios) -> Gradient, in reverse mode (jax.grad) or forward (a jvp
+    per direction); each scenario is differentiated on its own and non-finite ones are dropped."""
     if mode not in MODES:
         raise ValueError(f"unknown gradient mode {mode!r}; known: {', '.join(MODES)}")
 
-    def gradient(theta, base, sc) -> Gradient:
+    def one(theta, base, sc):
         if mode == "reverse":
-            value, g = jax.value_and_grad(loss)(theta, base, sc)
+            (value, ev), g = jax.value_and_grad(loss, has_aux=True)(theta, base, sc)
         else:
             f = lambda th: loss(th, base, sc)  # noqa: E731
             basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
-            value, g = jax.vmap(lambda v: jax.jvp(f, (theta,), (v,)), out_axes=(None, 0))(basis)
-        return Gradient(loss=value, grad=g, finite=jnp.all(jnp.isfinite(g)) & jnp.isfinite(value))
+            (value, ev), (g, _) = jax.vmap(lambda v: jax.jvp(f, (theta,), (v,)), out_axes=(None, 0))(basis)
+        return value, g, ev
+
+    def gradient(theta, base, scenarios) -> Gradient:
+        values, grads, evs = jax.vmap(one, in_axes=(None, None, 0))(theta, base, scenarios)
+        ok = jnp.all(jnp.isfinite(grads), axis=1) & jnp.isfinite(values)
+        n_ok = jnp.sum(ok)
+        g = jnp.sum(jnp.where(ok[:, None], grads, 0.0), axis=0) / jnp.maximum(n_ok, 1)
+        return Gradient(loss=jnp.mean(values), grad=g, finite=n_ok > 0, dropped=jnp.sum(~ok), evaluation=B.aggregate(evs))
 
     return gradient
 
 
-def clip_by_global_norm(g: jax.Array, max_norm: float) -> jax.Array:
-    """Scale g down to a global norm of at most max_norm (optax.clip_by_global_norm's rule)."""
-    norm = jnp.sqrt(jnp.sum(g * g))
-    return g * jnp.minimum(1.0, max_norm / jnp.maximum(norm, 1e-30))
-
-
-def report_non_finite(names: Sequence[str], thetas: np.ndarray, grads: np.ndarray) -> list[str]:
-    """One line per parameter set whose gradient has a NaN or inf, naming its values."""
-    lines = []
-    bad = ~np.all(np.isfinite(grads), axis=-1)
-    for i in np.flatnonzero(bad):
-        values = ", ".join(f"{n}={v:.6g}" for n, v in zip(names, thetas[i]))
-        lines.append(f"non-finite gradient for parameter set {i}: {values}")
-    return lines
+__all__ = ["Gradient", "MODES", "check_tunable", "make_gradient", "make_loss", "set_loss", "values_of", "with_values"]
