@@ -1,13 +1,45 @@
-"""Test-suite set-up: float64 for checks, and JAX's persistent compilation cache (outside the repo)
-read but never written by this long-lived process (see precision.enable_compilation_cache); the CLIs
-the tests start as subprocesses write it, as a user's runs do."""
+"""Test-suite set-up: float64 for checks; JAX's persistent compilation cache (outside the repo) read
+but never written by this long-lived process (see precision.enable_compilation_cache); and the few
+compiled programs that many tests share, built once per session and called the same way everywhere
+(another argument structure would be another compilation):
+
+- `c_rollout`, `mjx_rollout`: one rollout of SHORT_STEPS on each engine (a single robot);
+- `c_evaluate`: batch.Batched over make_evaluate on the C engine (every batch test and FD check);
+- `tuner_step`: the tuner's own optimiser step (tune.methods.step_fn) vmapped over GRAD_BATCH
+  starts, the suite's one reverse-mode gradient compilation.
+
+Tests marked `slow` (the whole paper scenario on MJX, gradients over the whole task, the CLIs'
+kill-and-resume runs) form the second tier: `python -m pytest -q -m slow`.
+"""
 import pytest
 
 from twmm_jax import precision
-from twmm_jax.control import params as P
 
 precision.set_precision("float64")
 precision.enable_compilation_cache(writes=False)
+
+SHORT_STEPS = 400  # 0.4 s: the human starts pulling at 0.05 s, so every gain already matters
+GRAD_BATCH = 4  # the tuner step's population: one compilation for the session
+
+
+def short_scenario():
+    """0.05 s at rest, then the human walks off 0.1 rad to the side (every test's short task)."""
+    from twmm_jax import human
+
+    return human.transport(distance=0.3, speed=0.3, t_rest=0.05, t_ramp=0.3, t_hold=0.2, heading=0.1)
+
+
+def tuner_config(**tune):
+    """The tuner's resolved configuration for the short task: every tunable field, the paper's base."""
+    from tune import config as C
+    from twmm_jax.control import params as P
+
+    cfg = C.defaults(gpu=False)
+    names = [n for n in P.FIELDS if n != "q0_weight"]
+    over = {"tune": {"params": names, "horizon": SHORT_STEPS / 1000, "starts": GRAD_BATCH, "optimizer": "sgd",
+                     "learning_rate": 1.0, "schedule": "constant", "clip_norm": 1e30, "engine": "c", **tune},
+            "scenarios": {"names": ["paper"], "n_random": 0}}
+    return C.resolve(C.merge(cfg, over))
 
 
 @pytest.fixture(scope="session")
@@ -18,32 +50,74 @@ def robot():
     return rb.load()
 
 
-GRAD_STEPS = 400  # 0.4 s: the human starts pulling at 0.05 s, so every gain already matters
-GRAD_NAMES = tuple(n for n in P.FIELDS if n != "q0_weight")  # every tunable field but the IK weight
-GRAD_BATCH = 4  # every batched-gradient call has this many items: one compilation for the session
-
-
 @pytest.fixture(scope="session")
-def grad_scenario():
-    from twmm_jax import human
-
-    return human.transport(distance=0.3, speed=0.3, t_rest=0.05, t_ramp=0.3, t_hold=0.2)
+def scenario():
+    return short_scenario()
 
 
-@pytest.fixture(scope="session")
-def batched_gradient(robot):
-    """Reverse-mode gradient of the loss over GRAD_NAMES, vmapped over GRAD_BATCH parameter sets
-    (shared by test_grad and test_batch: the costliest compilation of the suite, done once)."""
+def _rollout(robot, engine):
+    """A jitted rollout of SHORT_STEPS always called with an explicit start (the scenario's rest by
+    default), so that every call has one argument structure: one compilation."""
     import jax
 
-    from twmm_jax import grad as G
+    from twmm_jax import engine as E
+    from twmm_jax import robot as rb
+    from twmm_jax import sim
 
-    loss = G.make_loss(robot, GRAD_STEPS, GRAD_NAMES, decimation=10)
-    fn = jax.jit(jax.vmap(G.make_gradient(loss, "reverse"), in_axes=(0, 0, None)))
+    eng = E.make(robot, engine)
+    compiled = jax.jit(sim.make_rollout(robot, SHORT_STEPS, engine=eng))
+    rest = rb.rest_qpos_fn(robot)
 
-    def gradient(thetas, bases, sc):
-        if thetas.shape[0] != GRAD_BATCH:
-            raise ValueError(f"batched_gradient takes {GRAD_BATCH} items, got {thetas.shape[0]}")
-        return fn(thetas, bases, sc)
+    def run(params, sc, state0=None):
+        if state0 is None:
+            state0 = eng.rest(rest(sc.object_weight / robot.geometry.gravity))
+        return compiled(params, sc, state0)
 
-    return loss, gradient
+    return run
+
+
+@pytest.fixture(scope="session")
+def c_rollout(robot):
+    return _rollout(robot, "c")
+
+
+@pytest.fixture(scope="session")
+def mjx_rollout(robot):
+    return _rollout(robot, "mjx")
+
+
+@pytest.fixture(scope="session")
+def c_evaluate(robot):
+    """Batched(make_evaluate) on the C engine over SHORT_STEPS: call it with (params batch, scenario)."""
+    from twmm_jax import batch as B
+
+    return B.Batched(B.make_evaluate(robot, SHORT_STEPS, engine="c"))
+
+
+@pytest.fixture(scope="session")
+def tuner_problem(robot, scenario):
+    """The tuner's Problem on the short task (its set: the short scenario alone)."""
+    from tune import problem as PR
+    from twmm_jax import scenarios as S
+
+    return PR.build(tuner_config(), robot, scenarios=S.stack([scenario], ["short"]))
+
+
+@pytest.fixture(scope="session")
+def tuner_step(tuner_problem):
+    """The tuner's own step, vmapped over GRAD_BATCH starts, with plain SGD at rate 1 and no
+    clipping: z_new = z - dL/dz, so the update is the gradient itself."""
+    import jax
+
+    from tune import methods as M
+
+    cfg = tuner_config()
+    opt = M.make_optimizer(cfg["tune"])
+    step = jax.jit(jax.vmap(M.step_fn(tuner_problem, opt)))
+
+    def run(z):
+        if z.shape[0] != GRAD_BATCH:
+            raise ValueError(f"tuner_step takes {GRAD_BATCH} starts, got {z.shape[0]}")
+        return step(z, jax.vmap(opt.init)(z))
+
+    return run

@@ -1,10 +1,12 @@
-"""cost.py: metrics against numpy on a synthetic trace; the loss is smooth and finite."""
+"""cost.py: metrics against numpy on a synthetic trace; the stability metric scores a statically
+leaning, balanced robot zero; the settling time and the loss's terms against hand-computed values;
+the loss is smooth and finite."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from twmm_jax import cost
+from twmm_jax import cost, sim
 from twmm_jax.sim import Trace
 
 DT = 0.01
@@ -14,10 +16,12 @@ def _trace(n=200, seed=0):
     rng = np.random.default_rng(seed)
     f = lambda *shape: jnp.asarray(rng.normal(size=(n, *shape)))  # noqa: E731
     t = jnp.arange(1, n + 1) * DT
-    return Trace(t=t, q0=0.3 * f(), q0_dot=f(), q0_cmd=f(), phi=jnp.cumsum(f()) * 0.01, k=jnp.tanh(f()),
-                 manipulability=0.05 + 0.01 * jnp.abs(f()), v_obj=jnp.abs(f()), f_hum=f(3), f_hat=f(3),
-                 obj_pos=f(3), obj_vel=f(3), obj_des=f(2), base_pos=f(3), ctrl=f(6), x_err=f(3),
-                 fallen=jnp.zeros(n, bool).at[-5:].set(True), diverged=jnp.zeros(n, bool))
+    des = jnp.stack([jnp.minimum(t, 1.0), 0.0 * t], 1)  # the desired point stops at t = 1 s
+    return Trace(t=t, q0=0.3 * f(), q0_dot=f(), q0_cmd=f(), phi=jnp.cumsum(f()) * 0.01, phi_dot=0.1 * f(),
+                 k=jnp.tanh(f()), manipulability=0.05 + 0.01 * jnp.abs(f()), v_obj=jnp.abs(f()), f_hum=f(3),
+                 f_hat=f(3), yaw_torque=f(), obj_pos=f(3), obj_vel=f(3), obj_des=des, base_pos=f(3),
+                 qpos=f(17), ctrl=f(6), x_err=f(3), fallen=jnp.zeros(n, bool).at[-5:].set(True),
+                 diverged=jnp.zeros(n, bool))
 
 
 def test_metrics_match_numpy():
@@ -28,14 +32,66 @@ def test_metrics_match_numpy():
     assert float(m.force_rms) == pytest.approx(np.sqrt(np.mean(fh**2)))
     assert float(m.force_peak) == pytest.approx(fh.max())
     assert float(m.human_work) == pytest.approx(np.sum(np.abs(np.sum(a.f_hum * a.obj_vel, 1))) * DT)
-    assert float(m.pitch_max) == pytest.approx(np.abs(a.q0).max())
-    assert float(m.pitch_rms) == pytest.approx(np.sqrt(np.mean(a.q0**2)))
+    dev = a.q0 - a.q0_cmd
+    assert float(m.balance_rms) == pytest.approx(np.sqrt(np.mean(dev**2)))
+    assert float(m.balance_max) == pytest.approx(np.abs(dev).max())
+    assert float(m.pitch_rate_rms) == pytest.approx(np.sqrt(np.mean(a.q0_dot**2)))
+    assert float(m.lean_max) == pytest.approx(np.abs(a.q0).max())
+    assert float(m.lean_rms) == pytest.approx(np.sqrt(np.mean(a.q0**2)))
+    assert float(m.fall_margin) == pytest.approx(sim.FALL_PITCH - np.abs(a.q0).max())
     assert float(m.fell) == 1.0
     assert float(m.v_end) == pytest.approx(a.manipulability[-1])
     assert float(m.v_moving) == pytest.approx(a.manipulability[a.k > 0].max())
+    assert float(m.v_ratio) == pytest.approx(a.manipulability[-1] / a.manipulability[a.k > 0].max())
     assert float(m.phi_change) == pytest.approx(a.phi[-1] - a.phi[0])
     err = np.linalg.norm(a.obj_pos[:, :2] - a.obj_des, axis=1)
     assert float(m.tracking_rms) == pytest.approx(np.sqrt(np.mean(err**2)))
+
+
+def test_a_statically_leaning_balanced_robot_scores_zero_deviation():
+    """Leaning 0.48 rad back with the object held, standing still in balance (the pitch the
+    controller asks for): no balance deviation and no pitch rate, however large the lean."""
+    n = 100
+    tr = _trace(n)._replace(q0=jnp.full(n, -0.48), q0_cmd=jnp.full(n, -0.48), q0_dot=jnp.zeros(n),
+                            fallen=jnp.zeros(n, bool))
+    m = cost.metrics(tr, DT)
+    assert float(m.balance_rms) == 0.0 and float(m.balance_max) == 0.0 and float(m.pitch_rate_rms) == 0.0
+    assert float(m.lean_max) == pytest.approx(0.48)  # the lean is still reported
+    assert float(cost.loss_terms(tr)["stability"]) == 0.0
+
+
+def test_stop_and_settling_times():
+    n = 300
+    tr = _trace(n)
+    t = np.asarray(tr.t)
+    rate = np.where(t < 1.5, 0.0, np.where(t < 2.2, 0.3, 0.001))  # turns from 1.5 s to 2.2 s after a stop at 1 s
+    m = cost.metrics(tr._replace(phi_dot=jnp.asarray(rate)), DT)
+    assert float(cost.stop_time(tr)) == pytest.approx(1.0)  # the first row at the final point
+    assert float(m.settle_time) == pytest.approx(2.2 - 1.0, abs=1e-9)
+    still_turning = tr._replace(phi_dot=jnp.full(n, 0.1))
+    assert float(cost.metrics(still_turning, DT).settle_time) == float("inf")
+
+
+def test_loss_terms_against_hand_computed_values():
+    """Each term on a trace built so that it is computed by hand."""
+    n = 100
+    w = cost.LossWeights()
+    fx = jnp.where(jnp.arange(n) < 50, 3.0, 4.0)  # RMS sqrt((9 + 16) / 2)
+    v = jnp.full(n, 0.002).at[-1].set(0.001)
+    tr = _trace(n)._replace(f_hum=jnp.stack([fx, 0 * fx, 0 * fx], 1), q0=jnp.full(n, -0.5),
+                            q0_cmd=jnp.full(n, -0.5).at[:25].set(-0.6), q0_dot=jnp.full(n, 0.25),
+                            manipulability=v, fallen=jnp.zeros(n, bool))
+    terms = cost.loss_terms(tr, w)
+    assert float(terms["burden"]) == pytest.approx(np.sqrt(12.5) / w.force_scale)
+    peak = w.peak_softness * np.log(50 * np.exp(3 / w.peak_softness) + 50 * np.exp(4 / w.peak_softness))
+    assert float(terms["peak"]) == pytest.approx(peak / w.peak_scale)
+    assert float(terms["stability"]) == pytest.approx(np.sqrt(0.25 * 0.01) / w.balance_scale + 0.25 / w.rate_scale)
+    v_ref = w.v_softness * np.log(99 * np.exp(0.002 / w.v_softness) + np.exp(0.001 / w.v_softness))
+    assert float(terms["configuration"]) == pytest.approx(0.001 / v_ref)
+    excess = np.log1p(np.exp((0.5 - w.fall_margin) / w.fall_softness))
+    assert float(terms["fall"]) == pytest.approx(excess)
+    total = sum(getattr(w, k) * float(x) for k, x in terms.items())
+    assert float(cost.loss(tr, w)) == pytest.approx(total)
 
 
 def test_loss_gradient_is_finite_and_matches_finite_differences():
@@ -46,15 +102,9 @@ def test_loss_gradient_is_finite_and_matches_finite_differences():
     h = 1e-6
     fd = (cost.loss(tr._replace(q0=tr.q0 + h * direction)) - cost.loss(tr._replace(q0=tr.q0 - h * direction))) / (2 * h)
     assert float(g @ direction) == pytest.approx(float(fd), rel=1e-5)
-    # at zero force and zero pitch (sqrt at 0) the gradient is still finite
-    zero = tr._replace(f_hum=jnp.zeros_like(tr.f_hum), q0=jnp.zeros_like(tr.q0))
+    # at zero force and zero deviation (sqrt at 0) the gradient is still finite
+    zero = tr._replace(f_hum=jnp.zeros_like(tr.f_hum), q0=tr.q0_cmd)
     g0 = jax.grad(lambda f: cost.loss(zero._replace(f_hum=f)))(zero.f_hum)
     assert np.all(np.isfinite(np.asarray(g0)))
-
-
-def test_loss_terms_are_weighted():
-    tr = _trace(seed=3)
-    terms = cost.loss_terms(tr)
-    w = cost.LossWeights(burden=2.0, stability=0.5, configuration=3.0, fall=1.0)
-    expect = 2.0 * terms["burden"] + 0.5 * terms["stability"] + 3.0 * terms["configuration"] + 1.0 * terms["fall"]
-    assert float(cost.loss(tr, w)) == pytest.approx(float(expect))
+    g1 = jax.grad(lambda q: cost.loss(zero._replace(q0=q)))(zero.q0)
+    assert np.all(np.isfinite(np.asarray(g1)))

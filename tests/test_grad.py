@@ -1,77 +1,161 @@
-"""grad.py: gradients of the loss through the whole closed-loop rollout, against central finite
-differences (float64) at three parameter points, forward against reverse mode, bad input."""
+"""grad.py, as the tuner runs it: the tuner's own optimiser step (tune.methods.step_fn: twmm_jax.grad
+composed with tune.transform's coordinates) against central differences of the loss (float64) at
+three parameter points, for every tunable parameter; a scenario whose gradient is not finite is left
+out of its set's mean; forward mode equals reverse mode; over the paper's whole scenario the
+tuner's gradient points downhill; bad input."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from tune import transform as T
 from twmm_jax import grad as G
+from twmm_jax import human, sim
+from twmm_jax import scenarios as S
 from twmm_jax.control import params as P
 
-from conftest import GRAD_BATCH, GRAD_NAMES
+from conftest import GRAD_BATCH, SHORT_STEPS, tuner_config
 
-
-REL_TOL = 0.05  # the acceptance: 5% relative ...
-FLOOR = 1e-4  # ... unless |theta dL/dtheta| is below FLOOR x the largest (a near-zero sensitivity)
-FD_REL_STEP = 1e-5
+REL_TOL = 0.05  # 5% relative ...
+FLOOR = 1e-4  # ... unless |dL/dz| is below FLOOR x the largest (a near-zero sensitivity)
+FD_STEP = 1e-5  # in z (the tuner's coordinates)
 MODES_REL_TOL = 1e-6
-NAMES = tuple(n for n in P.FIELDS if n != "q0_weight")
-assert NAMES == GRAD_NAMES
 POINTS = {
     "paper": P.PAPER,
     "softer": P.PAPER._replace(wheel_kp=600.0, wheel_kv=45.0, imp_k=150.0, alpha=120.0, v_a=0.1, g_dob=40.0),
-    "stiffer": P.PAPER._replace(posture_kp=1200.0, imp_m=1.5, imp_d=30.0, follow_m=8.0, config_kp=5e3, g_rob=80.0),
+    "stiffer": P.PAPER._replace(posture_kp=1200.0, imp_m=1.5, imp_d=30.0, follow_m=8.0, config_kp=2e4, g_rob=80.0),
 }
 
 
-@pytest.fixture(scope="session")
-def scenario(grad_scenario):
-    return grad_scenario
+def _z(problem, params):
+    theta = np.array([float(getattr(params, n)) for n in problem.names])
+    return T.to_z(theta, problem.low, problem.high)
 
 
 @pytest.fixture(scope="session")
-def gradients_at_points(batched_gradient, scenario):
-    """The default (reverse) gradient at every point, in one batched call (a filler pads the batch)."""
-    _, gradient = batched_gradient
-    items = list(POINTS.values())
-    items += [P.PAPER] * (GRAD_BATCH - len(items))
-    bases = P.stack(items)
-    thetas = jnp.stack([G.values_of(P.as_arrays(p), NAMES) for p in items])
-    g = gradient(thetas, bases, scenario)
-    return {name: (np.asarray(g.grad[i]), bool(g.finite[i])) for i, name in enumerate(POINTS)}
+def step_at_points(tuner_problem, tuner_step):
+    """The tuner's step from every point at once (a filler pads the population)."""
+    items = list(POINTS.values()) + [P.PAPER] * (GRAD_BATCH - len(POINTS))
+    z = jnp.asarray(np.stack([_z(tuner_problem, p) for p in items]))
+    new_z, _, loss, aux, gnorm, finite = tuner_step(z)
+    grads = np.asarray(z - new_z)  # SGD at rate 1, no clipping: the update is the gradient
+    return {name: (np.asarray(z[i]), grads[i], bool(finite[i]), float(loss[i])) for i, name in enumerate(POINTS)}
 
 
-@pytest.fixture(scope="session")
-def batched_loss(batched_gradient):
-    loss, _ = batched_gradient
-    return jax.jit(jax.vmap(loss, in_axes=(0, None, None)))
+def _set_loss(problem, c_evaluate, zs):
+    """The set's mean loss at each z, on the C engine (float64: MJX's to ~1e-15)."""
+    theta = np.asarray(T.to_params(jnp.asarray(zs), jnp.asarray(problem.low), jnp.asarray(problem.high)))
+    batch = P.stack([G.with_values(problem.base, problem.names, jnp.asarray(t)) for t in theta])
+    sc = jax.tree.map(lambda a: a[0], problem.scenarios.scenarios)  # the set holds the one short scenario
+    return c_evaluate(batch, sc).loss
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("point", list(POINTS))
-def test_default_mode_matches_central_differences(gradients_at_points, batched_loss, scenario, point):
-    base = P.as_arrays(POINTS[point])
-    theta = G.values_of(base, NAMES)
-    ad, finite = gradients_at_points[point]
+def test_tuner_step_matches_central_differences(tuner_problem, c_evaluate, step_at_points, point):
+    z, ad, finite, loss = step_at_points[point]
     assert finite
-    h = FD_REL_STEP * jnp.abs(theta)
-    eye = jnp.diag(h)
-    values = np.asarray(batched_loss(jnp.concatenate([theta + eye, theta - eye]), base, scenario))
-    fd = (values[: len(NAMES)] - values[len(NAMES):]) / (2 * np.asarray(h))
-    sens_fd, sens_ad = np.asarray(theta) * fd, np.asarray(theta) * ad  # dL / dlog(theta)
-    floor = FLOOR * np.max(np.abs(sens_fd))
-    for name, a, f in zip(NAMES, sens_ad, sens_fd):
-        assert abs(a - f) <= REL_TOL * abs(f) + floor, f"{point}: d/d{name}: AD {a:.6g} vs FD {f:.6g}"
+    d = z.size
+    eye = FD_STEP * np.eye(d)
+    values = _set_loss(tuner_problem, c_evaluate, np.concatenate([z[None], z + eye, z - eye]))
+    assert values[0] == pytest.approx(loss, rel=1e-9)  # the step's loss is the forward loss
+    fd = (values[1:d + 1] - values[d + 1:]) / (2 * FD_STEP)
+    floor = FLOOR * np.max(np.abs(fd))
+    for name, a, f in zip(tuner_problem.names, ad, fd):
+        assert abs(a - f) <= REL_TOL * abs(f) + floor, f"{point}: d/dz[{name}]: tuner {a:.6g} vs FD {f:.6g}"
 
 
-def test_forward_mode_equals_reverse_mode(robot, scenario):
-    names = ("wheel_kp", "v_a", "imp_d", "follow_m")
-    loss = G.make_loss(robot, 100, names, decimation=10)
+@pytest.mark.slow
+def test_every_default_parameter_has_a_gradient(tuner_problem, step_at_points):
+    """At the paper's defaults every tuned parameter moves the loss (none is dead in the tuner)."""
+    _, ad, _, _ = step_at_points["paper"]
+    assert tuner_problem.names == tuple(n for n in P.FIELDS if n != "q0_weight")
+    assert np.all(np.abs(ad) > 0)
+
+
+def _toy_loss(theta, base, sc):
+    """A loss of the gradient's shape with a known gradient: sc.human_k[0] * |theta|^2 (NaN where
+    human_k is NaN), and an Evaluation of constants."""
+    from twmm_jax import batch as B
+    from twmm_jax import cost
+
+    value = sc.human_k[0] * jnp.sum(theta * theta)
+    metrics = cost.Metrics(*[0.0 * value for _ in cost.Metrics._fields])
+    return value, B.Evaluation(metrics=metrics, loss=value, terms={"burden": value})
+
+
+@pytest.mark.parametrize("mode", G.MODES)
+def test_a_non_finite_scenario_is_left_out_of_the_mean(scenario, mode):
+    """A set whose second scenario is not finite (a NaN in its human): the set's gradient is the
+    first scenario's, and the dropped one is counted; a set with none finite gives no update."""
+    gradient = jax.jit(G.make_gradient(_toy_loss, mode))
+    bad = scenario._replace(human_k=scenario.human_k.at[0].set(jnp.nan))
+    other = scenario._replace(human_k=scenario.human_k.at[0].set(3.0))
+    theta, base = jnp.array([0.5, -2.0]), P.as_arrays(P.PAPER)
+    stacked = lambda *items: S.stack(list(items), [str(i) for i in range(len(items))]).scenarios  # noqa: E731
+    both = gradient(theta, base, stacked(other, bad))
+    assert bool(both.finite) and int(both.dropped) == 1
+    np.testing.assert_allclose(np.asarray(both.grad), 2 * 3.0 * np.asarray(theta), rtol=1e-12)
+    mean = gradient(theta, base, stacked(other, scenario))  # finite ones: the mean of both
+    np.testing.assert_allclose(np.asarray(mean.grad), (3.0 + float(scenario.human_k[0])) * np.asarray(theta), rtol=1e-12)
+    nothing = gradient(theta, base, stacked(bad, bad))
+    assert not bool(nothing.finite) and int(nothing.dropped) == 2 and np.all(np.asarray(nothing.grad) == 0)
+
+
+@pytest.mark.slow
+def test_a_diverged_rollout_is_dropped_from_the_set(robot, scenario):
+    """The same through MJX: a partner whose impedance is NaN makes its rollout diverge, and the
+    set's gradient is the healthy scenario's."""
+    names = ("wheel_kp", "imp_d")
+    loss = G.make_loss(robot, 100, names)
+    gradient = jax.jit(G.make_gradient(loss, "reverse"))
+    bad = scenario._replace(human_k=scenario.human_k.at[0].set(jnp.nan))
     base = P.as_arrays(P.PAPER)
     theta = G.values_of(base, names)
-    fwd = jax.jit(G.make_gradient(loss, "forward"))(theta, base, scenario)
-    rev = jax.jit(G.make_gradient(loss, "reverse"))(theta, base, scenario)
+    both = gradient(theta, base, S.stack([scenario, bad], ["ok", "bad"]).scenarios)
+    alone = gradient(theta, base, S.stack([scenario, scenario], ["ok", "ok2"]).scenarios)
+    assert bool(both.finite) and int(both.dropped) == 1 and int(alone.dropped) == 0
+    np.testing.assert_allclose(np.asarray(both.grad), np.asarray(alone.grad), rtol=1e-9, atol=1e-20)
+
+
+@pytest.mark.slow
+def test_forward_mode_equals_reverse_mode(robot, scenario):
+    names = ("wheel_kp", "v_a", "imp_d", "follow_m")
+    loss = G.make_loss(robot, 100, names)
+    base = P.as_arrays(P.PAPER)
+    theta = G.values_of(base, names)
+    one = S.stack([scenario], ["short"]).scenarios
+    fwd = jax.jit(G.make_gradient(loss, "forward"))(theta, base, one)
+    rev = jax.jit(G.make_gradient(loss, "reverse"))(theta, base, one)
     np.testing.assert_allclose(np.asarray(fwd.grad), np.asarray(rev.grad), rtol=MODES_REL_TOL)
     assert float(fwd.loss) == pytest.approx(float(rev.loss))
+
+
+@pytest.mark.slow
+def test_tuner_gradient_over_the_whole_paper_scenario_points_downhill(robot):
+    """One candidate, the paper's scenario, the tuner's default method (reverse mode, its default
+    parameters, its coordinates) over the whole task: finite, and a small step against it lowers
+    the loss of a plain forward rollout (C engine, float64)."""
+    from tune import config as C
+    from tune import problem as PR
+    from twmm_jax import batch as B
+
+    cfg = tuner_config(params=list(C.DEFAULT_PARAMS), horizon=0.0, starts=1)
+    problem = PR.build(cfg, robot, scenarios=S.build(S.SetSpec(names=("paper",)), 9.8))
+    z0 = jnp.asarray(problem.z0)
+    g = jax.jit(problem.gradient)(z0)
+    assert bool(g.finite) and int(g.dropped) == 0
+    grad = np.asarray(g.grad)
+    n = problem.n_steps
+    assert n == sim.n_steps_for(robot, human.duration(human.scenario("paper")))
+    forward = jax.jit(jax.vmap(B.make_set_evaluate(robot, n, engine="c"), in_axes=(0, None)))
+    steps = [0.0, 0.01, 0.03]
+    zs = [z0 - s * grad / np.linalg.norm(grad) for s in steps]
+    theta = [PR.to_theta(problem, z) for z in zs]
+    batch = P.stack([G.with_values(problem.base, problem.names, t) for t in theta])
+    losses = np.asarray(forward(batch, problem.scenarios.scenarios).loss)
+    assert losses[0] == pytest.approx(float(g.loss), rel=1e-6)
+    assert min(losses[1:]) < losses[0], f"no descent along -g: {losses}"
 
 
 @pytest.mark.parametrize("names,match", [(("wheel_kp", "nope"), "'nope'"), (("alpha", "alpha"), "twice"), ((), "empty")])
@@ -84,11 +168,3 @@ def test_bad_tunable_subset(names, match):
 def test_unknown_mode():
     with pytest.raises(ValueError, match="'sideways'"):
         G.make_gradient(lambda *a: 0.0, "sideways")
-
-
-def test_clipping_and_reporting():
-    g = jnp.array([3.0, 4.0])
-    np.testing.assert_allclose(G.clip_by_global_norm(g, 1.0), [0.6, 0.8])
-    np.testing.assert_allclose(G.clip_by_global_norm(g, 10.0), g)
-    lines = G.report_non_finite(("a", "b"), np.array([[1.0, 2.0], [3.0, 4.0]]), np.array([[0.1, 0.2], [np.nan, 1.0]]))
-    assert lines == ["non-finite gradient for parameter set 1: a=3, b=4"]

@@ -92,19 +92,29 @@ def test_platform_kinematics_inverse():
     assert float(K.nonholonomic_residual(jnp.cos(0.3), jnp.sin(0.3), jnp.array(0.3))) == pytest.approx(0, abs=1e-15)
 
 
+@pytest.mark.parametrize("reading", K.MANIPULABILITY_READINGS)
 @pytest.mark.parametrize("q1,q5", [(0.0, 0.0), (0.3, -1.0), (-0.5, 2.0), (1.2, 1.5)])
-def test_manipulability_closed_forms(robot, q1, q5):
+def test_manipulability_closed_forms(robot, q1, q5, reading):
+    """Both readings of eq. (33) against det(J' J'^T) of eqs. (29)-(32), and dV/dq5 against jax.grad."""
     g = robot.geometry
     l1, l2 = jnp.array(0.45), jnp.array(0.2)
     q1, q5 = jnp.array(q1), jnp.array(q5)
     jp = K.config_jacobian(g, l1, l2, q1, q5)
-    v = K.manipulability(g, l1, l2, q1, q5)
+    det = float(np.linalg.det(np.asarray(jp @ jp.T)))
+    v = K.manipulability(g, l1, l2, q1, q5, reading)
     _, c = K.handled_point_sc(l1, l2, q1, q5)
     r, w = float(g.wheel_radius), float(g.tread)
-    assert float(v) == pytest.approx(np.sqrt(np.linalg.det(np.asarray(jp @ jp.T))), rel=1e-9)
-    assert float(v) == pytest.approx(r * r / w * abs(float(c)), rel=1e-9)
-    auto = jax.grad(K.manipulability, argnums=4)(g, l1, l2, q1, q5)
-    assert float(auto) == pytest.approx(float(K.manipulability_grad_q5(g, l1, l2, q1, q5)), rel=1e-9, abs=1e-12)
+    expected = {"det": det, "sqrt": np.sqrt(det)}[reading]
+    assert float(v) == pytest.approx(expected, rel=1e-9)
+    assert float(v) == pytest.approx((r * r / w * abs(float(c))) ** {"det": 2, "sqrt": 1}[reading], rel=1e-9)
+    auto = jax.grad(K.manipulability, argnums=4)(g, l1, l2, q1, q5, reading)
+    closed = K.manipulability_grad_q5(g, l1, l2, q1, q5, reading)
+    assert float(auto) == pytest.approx(float(closed), rel=1e-9, abs=1e-12)
+
+
+def test_unknown_manipulability_reading_is_an_error(robot):
+    with pytest.raises(ValueError, match="unknown manipulability reading 'root'"):
+        K.manipulability(robot.geometry, 0.4, 0.2, 0.0, 0.0, "root")
 
 
 def test_manipulability_largest_along_heading_smallest_across(robot):

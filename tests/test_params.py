@@ -15,7 +15,7 @@ def test_defaults_are_table_iv():
     for name, value in TABLE_IV.items():
         assert getattr(P.TABLE_IV, name) == value, name
     changed = [n for n in P.FIELDS if getattr(P.PAPER, n) != getattr(P.TABLE_IV, n)]
-    assert changed == ["config_kp"]
+    assert changed == ["config_kp", "config_kv"]  # the configuration pair of eq. (34) only
 
 
 def test_defaults_validate():

@@ -1,4 +1,6 @@
 """The MJCF model (Table III), robot.py's loading, index maps and sensing, and MJX vs MuJoCo C."""
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -103,6 +105,9 @@ def test_sense_reads_pitch_yaw_and_joints(robot):
     vel = np.zeros(6)
     mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, i.ee_site, vel, 0)
     np.testing.assert_allclose(t.ee_vel, vel[3:], atol=1e-12)
+    np.testing.assert_allclose(t.cp_pos, d.site_xpos[i.cp_site])
+    mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, i.cp_site, vel, 0)
+    np.testing.assert_allclose(t.cp_vel, vel[3:], atol=1e-12)
 
 
 def _torques(xp, t, qpos, qvel, hold, robot):
@@ -152,6 +157,13 @@ def test_mjx_step_matches_mj_step(robot):
     assert np.ptp(qpos_c[:, robot.idx.arm_qpos[4]]) > 0.01
 
 
+class _State(NamedTuple):
+    """What robot.sense reads of a state."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+
+
 def test_rolls_without_slip(robot):
     """C engine: a pitch PD plus a scripted differential torque; measure (13), (15) and the constraint."""
     m = robot.mj_model
@@ -163,8 +175,9 @@ def test_rolls_without_slip(robot):
     i = robot.idx
     hold = np.array(d.qpos[list(i.arm_qpos[:4])])
     rows = []
+    sense = jax.jit(lambda qpos, qvel: rb.sense(robot, _State(qpos, qvel)))
     for k in range(3000):
-        s = rb.sense(robot, d)
+        s = sense(d.qpos.copy(), d.qvel.copy())
         v = d.qvel[0] * np.cos(float(s.phi)) + d.qvel[1] * np.sin(float(s.phi))
         lean = q0_bal + np.clip(0.3 * (0.5 - v), -0.1, 0.1)  # lean towards 0.5 m/s
         common = 80 * (float(s.q0) - lean) + 10 * float(s.q0_dot)
@@ -173,7 +186,7 @@ def test_rolls_without_slip(robot):
         d.ctrl[:] = np.concatenate([[common + diff, common - diff], arm])
         mujoco.mj_step(m, d)
         if k > 1500:
-            s = rb.sense(robot, d)
+            s = sense(d.qpos.copy(), d.qvel.copy())
             wheel_abs = np.asarray(s.wheel_dot) + float(s.q0_dot)  # absolute wheel rates
             v_pred, phid_pred = kinematics.platform_velocity(g, jnp.asarray(wheel_abs))
             vx, vy = d.qvel[0], d.qvel[1]
@@ -197,3 +210,27 @@ def test_rest_qpos_balances_and_levels_link3(robot):
     assert abs(d.subtree_com[robot.idx.base_body][0] - d.qpos[0]) < 1e-6  # the hand body weighs 1e-6 kg
     s = rb.sense(robot, d)
     assert float(s.q0 + s.q[1] + s.q[2] + s.q[3]) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_rest_qpos_fn_is_rest_qpos_in_jax(robot):
+    """The traceable rest pose (each scenario's object) against the numpy one: the same pitch and
+    arm, the settled height interpolated to within a micrometre."""
+    payloads = [0.5, 1.0, 2.5]
+    got = np.asarray(jax.jit(jax.vmap(rb.rest_qpos_fn(robot)))(jnp.asarray(payloads)))
+    height = robot.idx.root_qpos + 2
+    for payload, q in zip(payloads, got):
+        ref = rb.rest_qpos(robot, payload_mass=payload)
+        np.testing.assert_allclose(np.delete(q, height), np.delete(ref, height), atol=1e-12)
+        assert abs(q[height] - ref[height]) < 1e-6
+
+
+def test_ideal_variant_has_no_limits_and_no_slip():
+    ideal, modelled = rb.load(variant="ideal").mj_model, rb.load().mj_model
+    assert not ideal.actuator_ctrllimited.any() and modelled.actuator_ctrllimited.all()
+    mu = ideal.numeric_data[ideal.numeric_adr[mujoco.mj_name2id(ideal, mujoco.mjtObj.mjOBJ_NUMERIC, "ideal_friction")]]
+    assert mu >= 10 * modelled.pair_friction[:, 0].max()
+    np.testing.assert_allclose(ideal.pair_friction[:, :2], mu)
+    assert ideal.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    np.testing.assert_array_equal(ideal.body_mass, modelled.body_mass)  # the robot itself is the same
+    with pytest.raises(ValueError, match="unknown robot variant 'soft'"):
+        rb.load(variant="soft")

@@ -22,8 +22,10 @@ from twmm_jax import batch as B
 from twmm_jax import scenarios as S
 from twmm_jax.control import params as P
 
-HORIZON = 0.1  # s: 100 steps; a chunk of 16 rows takes seconds on this CPU, time to kill a run mid-way
+HORIZON = 1.0  # s: a chunk of 16 rows takes seconds on the C engine here, time to kill a run mid-way
 ROWS = 64
+MJX_HORIZON = 0.05  # s: the MJX rows (slow tier): MJX steps ~100 robot-steps/s batched on this CPU
+MJX_ROWS = 16
 
 
 def _space(**kw):
@@ -48,8 +50,18 @@ def space_file(tmp_path_factory):
 def reference(tmp_path_factory):
     """The 64-row sweep run in this process on one device (float64)."""
     out = tmp_path_factory.mktemp("sweep") / "ref"
-    summary = R.run(SP.from_dict(_space()), out, chunk_size=16, precision="float64", progress=False)
+    summary = R.run(SP.from_dict(_space()), out, chunk_size=16, precision="float64", progress=False, engine="c")
     return out, summary
+
+
+@pytest.fixture(scope="session")
+def mjx_reference(tmp_path_factory):
+    """The first MJX_ROWS rows over MJX_HORIZON, on the C engine and on MJX (one device)."""
+    root = tmp_path_factory.mktemp("sweep-mjx")
+    space = SP.from_dict(_space(rows=MJX_ROWS, horizon=MJX_HORIZON))
+    for engine in ("c", "mjx"):
+        R.run(space, root / engine, chunk_size=MJX_ROWS, precision="float64", progress=False, engine=engine)
+    return root
 
 
 def _cli(args, env_extra=None, **kw):
@@ -119,6 +131,8 @@ def test_cli_errors_come_before_compiling(tmp_path, space_file, capsys):
     blocker.write_text("")
     assert cli.main(["run", "--space", str(space_file), "--out", str(blocker / "sub")]) == 2
     assert "cannot write to" in capsys.readouterr().err
+    assert cli.main(["run", "--space", str(space_file), "--out", str(tmp_path / "y"), "--chunk-size", "0"]) == 2
+    assert "--chunk-size must be a positive number of rows, got 0" in capsys.readouterr().err
 
 
 # ---- the dataset ----------------------------------------------------------------------------
@@ -142,13 +156,13 @@ def test_rows_equal_single_rollouts(robot, reference):
     df = dataset.read(out)
     space = SP.from_dict(_space())
     scen = S.build(space.scenarios, float(robot.geometry.gravity))
-    evaluate = jax.jit(B.make_set_evaluate(robot, int(round(HORIZON / robot.dt)), R.DECIMATION))
+    evaluate = jax.jit(B.make_set_evaluate(robot, int(round(HORIZON / robot.dt)), engine="c"))
     for i in (0, 37, 63):
         row = df.iloc[i]
         params = P.as_arrays(P.PAPER._replace(wheel_kp=row.wheel_kp, imp_d=row.imp_d, v_a=row.v_a))
         ev = evaluate(params, scen.scenarios)
         assert row.loss == pytest.approx(float(ev.loss), rel=1e-9)
-        for m in ("force_rms", "pitch_max", "v_end", "tracking_rms"):
+        for m in ("force_rms", "balance_rms", "v_end", "tracking_rms"):
             assert row[m] == pytest.approx(float(getattr(ev.metrics, m)), rel=1e-9, abs=1e-12), m
 
 
@@ -172,11 +186,21 @@ def _wait_for_parts(out, n, proc, timeout=600):
         time.sleep(0.05)
 
 
+@pytest.mark.slow
+def test_mjx_rows_agree_with_the_c_engines(mjx_reference):
+    c, m = dataset.read(mjx_reference / "c"), dataset.read(mjx_reference / "mjx")
+    assert list(c["row"]) == list(m["row"]) == list(range(MJX_ROWS))
+    np.testing.assert_allclose(m[list(R.METRIC_COLUMNS)].to_numpy(), c[list(R.METRIC_COLUMNS)].to_numpy(),
+                               rtol=1e-6, atol=1e-9)
+    assert dataset.metadata(mjx_reference / "mjx")["engine"] == "mjx"
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_kill_then_resume_writes_every_row_once(reference, space_file, tmp_path, sig):
     out = tmp_path / "killed"
     args = ["run", "--space", str(space_file), "--out", str(out), "--chunk-size", "16", "--precision", "float64",
-            "--no-progress"]  # the reference's chunk: its compiled function comes from the persistent cache
+            "--no-progress"]  # the C engine (auto on this CPU), the reference's chunk
     proc = _cli(args)
     _wait_for_parts(out, 1, proc)
     proc.send_signal(sig)
@@ -200,19 +224,25 @@ def test_resume_into_a_different_space_is_refused(reference, tmp_path, capsys):
 
     other = tmp_path / "other.toml"
     other.write_bytes(tomli_w.dumps(_space(seed=99)).encode())
-    assert cli.main(["run", "--space", str(other), "--out", str(out), "--resume", "--precision", "float64"]) == 2
+    assert cli.main(["run", "--space", str(other), "--out", str(out), "--resume", "--precision", "float64",
+                     "--engine", "c"]) == 2
     errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "different space" in errors[0]
 
 
-def test_sharded_over_four_host_devices_gives_the_same_rows(reference, space_file, tmp_path):
+@pytest.mark.slow
+def test_sharded_over_four_host_devices_gives_the_same_rows(mjx_reference, tmp_path):
+    import tomli_w
+
+    space = tmp_path / "space.toml"
+    space.write_bytes(tomli_w.dumps(_space(rows=MJX_ROWS, horizon=MJX_HORIZON)).encode())
     out = tmp_path / "sharded"
-    proc = _cli(["run", "--space", str(space_file), "--out", str(out), "--chunk-size", "16", "--devices", "4",
-                 "--precision", "float64", "--no-progress"],
+    proc = _cli(["run", "--space", str(space), "--out", str(out), "--chunk-size", str(MJX_ROWS), "--devices", "4",
+                 "--engine", "mjx", "--precision", "float64", "--no-progress"],
                 env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
-    _, err = proc.communicate(timeout=900)
+    _, err = proc.communicate(timeout=1500)
     assert proc.returncode == 0, err
     assert json.loads(pq.read_schema(dataset.parts(out)[0]).metadata[dataset.META_KEY])["device"].startswith("4 x")
-    df, ref = dataset.read(out), dataset.read(reference[0])
-    assert list(df["row"]) == list(range(ROWS))
+    df, ref = dataset.read(out), dataset.read(mjx_reference / "mjx")
+    assert list(df["row"]) == list(range(MJX_ROWS))
     np.testing.assert_allclose(df[list(R.METRIC_COLUMNS)].to_numpy(), ref[list(R.METRIC_COLUMNS)].to_numpy(), rtol=1e-9)

@@ -1,6 +1,7 @@
-"""The tuner end to end at a tiny size: its outputs, SIGKILL mid-run then --resume (a real
-subprocess) against an uninterrupted run, the black-box baselines on the same rollout budget, and
-the held-out evaluation."""
+"""The tuner end to end at a tiny size, as fresh processes (they write the compilation cache that
+this process only reads): its outputs, the black-box baselines on the same rollout budget, the
+evaluation on both engines; in the slow tier the gradient run, and SIGKILL mid-run then --resume
+against the uninterrupted run."""
 import json
 import os
 import pickle
@@ -19,58 +20,99 @@ from tune import evaluate as EV
 from tune import optimize as O
 from tune import report as RE
 
-ITERATIONS, STARTS = 8, 2
-COMMON = ["--horizon", "0.1", "--iterations", str(ITERATIONS), "--starts", str(STARTS), "--precision", "float64",
-          "--scenarios.n_random", "1", "--evaluate.n_random", "1", "--no-progress"]
-
-
+ITERATIONS, STARTS = 4, 2
+COMMON = ["--horizon", "0.3", "--starts", str(STARTS), "--precision", "float64", "--scenarios.n_random", "1",
+          "--evaluate.n_random", "1", "--no-progress"]
 TUNE = [sys.executable, "-m", "tune.optimize"]
 
 
 def _tune(args, timeout=1800):
-    """The CLI in a fresh process: it writes the compilation cache (this process only reads it), so
-    the runs after the first one here skip compiling the gradient step."""
     return subprocess.run([*TUNE, *args], capture_output=True, text=True, timeout=timeout, env=os.environ)
-
-
-@pytest.fixture(scope="session")
-def uninterrupted(tmp_path_factory):
-    out = tmp_path_factory.mktemp("tune") / "full"
-    r = _tune([*COMMON, "--out", str(out), "--no-evaluate"])
-    assert r.returncode == 0, r.stderr
-    return out
 
 
 def _history(out):
     return pd.read_parquet(out / CK.HISTORY).sort_values(["iteration", "start"]).reset_index(drop=True)
 
 
-def test_run_writes_its_outputs(uninterrupted):
-    out = uninterrupted
+@pytest.fixture(scope="session")
+def random_run(tmp_path_factory):
+    """A random-search run on the C engine (the CPU's engine for forward rollouts)."""
+    out = tmp_path_factory.mktemp("tune") / "random"
+    r = _tune([*COMMON, "--method", "random", "--iterations", str(ITERATIONS), "--out", str(out), "--no-evaluate"])
+    assert r.returncode == 0, r.stderr
+    return out, r
+
+
+def test_run_writes_its_outputs(random_run):
+    out, r = random_run
     h = _history(out)
-    assert len(h) == ITERATIONS * STARTS
-    assert sorted(set(zip(h.iteration, h.start))) == [(i, s) for i in range(ITERATIONS) for s in range(STARTS)]
-    for col in ("loss", "burden", "stability", "configuration", "fall", "grad_norm", "iter_s", "elapsed_s",
-                "wheel_kp", "v_a", "alpha"):
+    lam = h.groupby("iteration").size().iloc[0]
+    assert set(h.iteration) == set(range(h.iteration.max() + 1))
+    for col in ("loss", "term_burden", "term_peak", "term_stability", "term_configuration", "term_fall", "force_rms",
+                "balance_rms", "v_ratio", "iter_s", "elapsed_s", "wheel_kp", "v_a", "alpha"):
         assert col in h.columns and np.all(np.isfinite(h[col])), col
-    assert np.all(h.rollouts == (h.iteration + 1) * STARTS * 2)  # 2 scenarios: the trained one and 1 drawn
-    # start 0 begins at the paper's gains exactly
-    first = h[(h.iteration == 0) & (h.start == 0)].iloc[0]
-    assert first.wheel_kp == pytest.approx(900.0) and first.v_a == pytest.approx(0.06)
+    assert np.all(h.rollouts == (h.iteration + 1) * lam * 2)  # 2 scenarios: the trained one and 1 drawn
     best = RE.load_best(out)
     assert best["best"]["loss"] == pytest.approx(h[h.fell < 0.5].loss.min())
     assert set(best["tuned"]) == set(best["table_iv"]) == set(best["paper"])
     cfg = tomllib.loads((out / O.CONFIG).read_text())
-    assert cfg["tune"]["iterations"] == ITERATIONS and cfg["bounds"]["wheel_kp"] == [90.0, 9000.0]
+    assert cfg["tune"]["engine"] == "c"  # auto, resolved on this CPU and written
+    assert cfg["controller"] == {"manipulability": "det", "saturation": "balance_first"}
     for png in ("loss_curves.png", "paper_vs_tuned.png"):
         assert (out / png).stat().st_size > 0
+    assert "c engine" in r.stderr
 
 
-def test_the_optimiser_moves_the_parameters_downhill(uninterrupted):
-    h = _history(uninterrupted)
+@pytest.mark.parametrize("method", ["cmaes", "random"])
+def test_black_box_baselines_spend_the_gradient_runs_rollout_budget(random_run, tmp_path, method):
+    out = tmp_path / method
+    r = _tune([*COMMON, "--method", method, "--iterations", "6", "--out", str(out), "--no-evaluate"])
+    assert r.returncode == 0, r.stderr
+    h = _history(out)
+    budget = 6 * STARTS * 2  # the gradient run's: iterations x starts x scenarios
+    lam = h.groupby("iteration").size().iloc[0]
+    assert h.rollouts.max() == (budget // (lam * 2)) * lam * 2 <= budget
+    assert h["grad_norm"].isna().all() and h["method"].eq(method).all()
+    assert RE.load_best(out)["method"] == method
+
+
+def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
+    out, _ = random_run
+    assert EV.main([str(out)]) == 0
+    df = pd.read_csv(out / "evaluation.csv")
+    assert set(df["params"]) == set(EV.SETS) and set(df["group"]) == set(EV.GROUPS)
+    assert (df[df.group == "held_out"].scenarios == 2).all()  # the [evaluate] names and one drawn partner
+    assert (df[df.group == "partners"].scenarios == 8).all()
+    assert df[df.params == "paper"].burden_vs_paper.abs().max() == pytest.approx(0.0)
+    engines = pd.read_csv(out / "engines.csv")
+    assert set(engines.engine) == {"mjx", "c"} and set(engines.params) == {"table_iv", "paper", "tuned"}
+    for name in ("table_iv", "paper", "tuned"):  # float64, the same closed loop: the engines agree
+        pair = engines[engines.params == name].set_index("engine")
+        assert pair.loc["mjx", "force_rms"] == pytest.approx(pair.loc["c", "force_rms"], rel=1e-6)
+    text = capsys.readouterr().out
+    assert "never_reconfigures" in text and "the engines agree" in text
+
+
+@pytest.fixture(scope="session")
+def gradient_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune") / "gradient"
+    r = _tune([*COMMON, "--iterations", str(ITERATIONS), "--out", str(out), "--no-evaluate"])
+    assert r.returncode == 0, r.stderr
+    return out, r
+
+
+@pytest.mark.slow
+def test_the_gradient_run_moves_downhill_and_reports_skips(gradient_run):
+    out, r = gradient_run
+    h = _history(out)
+    assert len(h) == ITERATIONS * STARTS
     s0 = h[h.start == 0]
+    first = s0.iloc[0]
+    assert first.wheel_kp == pytest.approx(900.0) and first.v_a == pytest.approx(0.06)  # start 0: the paper's gains
     assert s0.wheel_kp.nunique() == ITERATIONS  # every step changed the gains
     assert s0.loss.iloc[-1] < s0.loss.iloc[0]
+    assert f"0 of {ITERATIONS * STARTS} updates skipped" in r.stderr
+    assert np.all(np.isfinite(h.grad_norm)) and (h.dropped == 0).all()
 
 
 def _wait_for_iterations(out, n, proc, timeout=900):
@@ -88,43 +130,21 @@ def _wait_for_iterations(out, n, proc, timeout=900):
         time.sleep(0.05)
 
 
-def test_sigkill_then_resume_equals_the_uninterrupted_run(uninterrupted, tmp_path):
+@pytest.mark.slow
+def test_sigkill_then_resume_equals_the_uninterrupted_run(gradient_run, tmp_path):
+    ref_out, _ = gradient_run
     out = tmp_path / "killed"
-    proc = subprocess.Popen([*TUNE, *COMMON, "--out", str(out), "--no-evaluate"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=os.environ)
-    _wait_for_iterations(out, 2, proc)
+    proc = subprocess.Popen([*TUNE, *COMMON, "--iterations", str(ITERATIONS), "--out", str(out), "--no-evaluate"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ)
+    _wait_for_iterations(out, 1, proc)
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=60)
     done = CK.load(out)["iteration"]
-    assert 2 <= done < ITERATIONS, "the kill must land mid-run"
+    assert 1 <= done < ITERATIONS, "the kill must land mid-run"
     again = _tune(["--resume", str(out), "--no-evaluate", "--no-progress"], timeout=900)
     assert again.returncode == 0, again.stderr
-    h, ref = _history(out), _history(uninterrupted)
+    h, ref = _history(out), _history(ref_out)
     assert list(zip(h.iteration, h.start)) == list(zip(ref.iteration, ref.start))  # each iteration exactly once
     cols = ["loss", "wheel_kp", "imp_k", "v_a", "alpha", "grad_norm", "force_rms"]
     np.testing.assert_allclose(h[cols].to_numpy(), ref[cols].to_numpy(), rtol=1e-9, atol=1e-12)
-    assert json.loads((out / RE.BEST).read_text())["tuned"] == pytest.approx(RE.load_best(uninterrupted)["tuned"])
-
-
-@pytest.mark.parametrize("method", ["cmaes", "random"])
-def test_black_box_baselines_spend_the_same_rollout_budget(tmp_path, method):
-    out = tmp_path / method
-    r = _tune([*COMMON, "--method", method, "--iterations", "6", "--out", str(out), "--no-evaluate"])
-    assert r.returncode == 0, r.stderr
-    h = _history(out)
-    budget = 6 * STARTS * 2  # the gradient run's: iterations x starts x scenarios
-    lam = h.groupby("iteration").size().iloc[0]
-    assert h.rollouts.max() == (budget // (lam * 2)) * lam * 2 <= budget
-    assert h["grad_norm"].isna().all() and h["method"].eq(method).all()
-    assert RE.load_best(out)["method"] == method
-
-
-def test_evaluate_compares_on_held_out_scenarios(uninterrupted, capsys):
-    assert EV.main([str(uninterrupted)]) == 0
-    df = pd.read_csv(uninterrupted / "evaluation.csv")
-    assert set(df["params"]) == set(EV.SETS) and set(df["group"]) == {"trained", "held_out"}
-    held = df[df.group == "held_out"]
-    assert (held.scenarios == 2).all()  # "short" and one drawn human and object
-    paper = df[(df.params == "paper")].iloc[0]
-    assert paper.burden_vs_paper == pytest.approx(0.0)
-    assert "never_reconfigures" in capsys.readouterr().out
+    assert json.loads((out / RE.BEST).read_text())["tuned"] == pytest.approx(RE.load_best(ref_out)["tuned"])

@@ -44,6 +44,10 @@ def test_file_then_flags_override(tmp_path):
     (["--bounds.wheel_kp", "1000,5000"], "does not hold the start value 900"),
     (["--iterations", "0"], "tune.iterations must be a positive integer"),
     (["--scenarios.names", "paper,moon"], "unknown scenario 'moon' in scenarios.names"),
+    (["--engine", "warp"], "unknown engine 'warp'"),
+    (["--gradient-mode", "sideways"], "unknown gradient_mode 'sideways'"),
+    (["--controller.manipulability", "root"], "unknown manipulability reading 'root'"),
+    (["--truncate-every", "-1"], "tune.truncate_every must be a non-negative integer"),
 ])
 def test_bad_flag_is_a_one_line_error_before_compiling(tmp_path, capsys, argv, message):
     assert O.main([*argv, "--out", str(tmp_path / "run")]) == 2
