@@ -199,6 +199,9 @@ def _all_functions(g):
         "config_jacobian": lambda q: K.config_jacobian(g, 0.4 + q[2], l2, q[1], q[5]),
         "manipulability": lambda q: K.manipulability(g, 0.4 + q[2], l2, q[1], q[5]),
         "manipulability_grad_q5": lambda q: K.manipulability_grad_q5(g, 0.4 + q[2], l2, q[1], q[5]),
+        "link_com_jacobian": lambda q: K.link_com_jacobian(g, q)[1],
+        "kinetic_q_gradient": lambda q: K.kinetic_q_gradient(g, q, jnp.concatenate([q[:2], q])),
+        "gravity_torques": lambda q: K.gravity_torques(g, q),
     }
 
 
@@ -213,3 +216,48 @@ def test_jit_vmap_and_finite_gradients(robot, name):
     for q in (rest, jnp.zeros(7)):
         jac = jax.jacrev(lambda qq: jnp.sum(f(qq)))(q)
         assert np.all(np.isfinite(np.asarray(jac))), name
+
+
+def _pendulum_by_autodiff(geom, q0, q_g, l_g, i_g):
+    """M' and g' of eq. (20) by jax.hessian / jax.grad of the Lagrangian (the closed forms' oracle)."""
+    g, r = geom.gravity, geom.wheel_radius
+    m0, c0, i0 = geom.link_mass[0], geom.link_com[0][2], geom.link_inertia[0][1, 1]
+    mg, l0 = geom.link_mass[1:].sum(), geom.joint_pos[1][2]
+    mw, iw = geom.wheel_mass, geom.wheel_inertia
+
+    def kinetic(qd):
+        th_r, th_l, q0d, qgd = qd
+        xd = 0.5 * r * (th_r + th_l)
+        a1, a2 = q0, q0 + q_g
+        v0 = jnp.stack([xd + c0 * jnp.cos(a1) * q0d, -c0 * jnp.sin(a1) * q0d])
+        vg = jnp.stack([xd + l0 * jnp.cos(a1) * q0d + l_g * jnp.cos(a2) * (q0d + qgd),
+                        -l0 * jnp.sin(a1) * q0d - l_g * jnp.sin(a2) * (q0d + qgd)])
+        return 0.5 * (2 * mw * xd**2 + iw * (th_r**2 + th_l**2) + m0 * v0 @ v0 + i0 * q0d**2 + mg * vg @ vg
+                      + i_g * (q0d + qgd) ** 2)
+
+    def potential(qq):
+        a1, a2 = qq[2], qq[2] + qq[3]
+        return g * (m0 * c0 * jnp.cos(a1) + mg * (l0 * jnp.cos(a1) + l_g * jnp.cos(a2)))
+
+    return jax.hessian(kinetic)(jnp.zeros(4)), jax.grad(potential)(jnp.stack([0.0, 0.0, q0, q_g]))
+
+
+def test_closed_forms_equal_autodiff(robot):
+    """The controller's closed forms against automatic differentiation at random poses: the links'
+    COM Jacobians (jacfwd of link_coms), dT/dq (grad of 1/2 v^T M v), g (grad of the potential) and
+    the pendulum's M', g' (hessian and grad of its Lagrangian)."""
+    g = robot.geometry
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        q, v = jnp.asarray(rng.normal(size=7)), jnp.asarray(rng.normal(size=9))
+        np.testing.assert_allclose(K.link_com_jacobian(g, q)[1], jax.jacfwd(lambda qq: K.link_coms(g, qq))(q), atol=JAC_TOL)
+        kinetic = jax.grad(lambda qq: 0.5 * v @ K.chain_mass_matrix(g, qq) @ v)(q)
+        np.testing.assert_allclose(K.kinetic_q_gradient(g, q, v), kinetic, atol=1e-10)
+        potential = jax.grad(lambda qq: g.gravity * jnp.sum(g.link_mass * K.link_coms(g, qq)[:, 2]))(q)
+        np.testing.assert_allclose(K.gravity_torques(g, q), potential, atol=1e-10)
+        l_g, q_g = K.second_pendulum(g, q)
+        i_g = K.manipulator_inertia(g, q)
+        pend = K.pendulum_model(g, q[0], q_g, l_g, i_g)
+        mass, grav = _pendulum_by_autodiff(g, q[0], q_g, l_g, i_g)
+        np.testing.assert_allclose(pend.mass, mass, atol=1e-12)
+        np.testing.assert_allclose(pend.gravity, grav, atol=1e-12)

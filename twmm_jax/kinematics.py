@@ -225,6 +225,29 @@ def link_coms(geom: Geometry, q: jax.Array) -> jax.Array:
     return pos[idx] + jnp.einsum("iab,ib->ia", rot[idx], geom.link_com)
 
 
+def _chain_mask() -> np.ndarray:
+    """(6, 7): 1 where chain joint j moves link i (j at or before the joint that sets i's frame)."""
+    frame = np.array(LINK_FRAME)
+    return (np.arange(len(CHAIN_JOINTS))[None, :] <= frame[:, None]).astype(float)
+
+
+def link_com_jacobian(geom: Geometry, q: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Geometric Jacobians of the links' centres of mass over [q0..q6] (eqs. 5, 6 for every link):
+    column j of link i is z_j x (com_i - p_j) where joint j moves link i, else 0.
+
+    Returns (coms (6, 3), jac (6, 3, 7), axes (7, 3)): in Sigma_R, the same as jax.jacfwd(link_coms)
+    at a fraction of its cost.
+    """
+    rot, pos = joint_frames(geom, q)
+    idx = jnp.array(LINK_FRAME)
+    coms = pos[idx] + jnp.einsum("iab,ib->ia", rot[idx], geom.link_com)
+    z = jnp.einsum("iab,ib->ia", rot, geom.joint_axis)  # (7, 3) joint axes in Sigma_R
+    lever = coms[:, None, :] - pos[None, :, :]  # (6, 7, 3)
+    cols = jnp.cross(jnp.broadcast_to(z, lever.shape), lever)  # (6, 7, 3)
+    jac = jnp.swapaxes(cols * jnp.asarray(_chain_mask(), q.dtype)[:, :, None], 1, 2)  # (6, 3, 7)
+    return coms, jac, z
+
+
 def manipulator_cog(geom: Geometry, q: jax.Array) -> jax.Array:
     """COG of the manipulator (links 1..5), eq. (17), in Sigma_R.
 
@@ -282,34 +305,22 @@ def pendulum_model(
     l0 = geom.joint_pos[1][2]
     mw, iw = geom.wheel_mass, geom.wheel_inertia
     dtype = jnp.result_type(q0, float)
-    zero = jnp.zeros(4, dtype)
 
-    def kinetic(qd):
-        th_r, th_l, q0d, qgd = qd
-        xd = 0.5 * r * (th_r + th_l)
-        a1, a2 = q0, q0 + q_g
-        v0 = jnp.stack([xd + c0 * jnp.cos(a1) * q0d, -c0 * jnp.sin(a1) * q0d])
-        vg = jnp.stack(
-            [
-                xd + l0 * jnp.cos(a1) * q0d + l_g * jnp.cos(a2) * (q0d + qgd),
-                -l0 * jnp.sin(a1) * q0d - l_g * jnp.sin(a2) * (q0d + qgd),
-            ]
-        )
-        return 0.5 * (
-            2 * mw * xd**2
-            + iw * (th_r**2 + th_l**2)
-            + m0 * v0 @ v0
-            + i0 * q0d**2
-            + mg * vg @ vg
-            + i_g * (q0d + qgd) ** 2
-        )
-
-    def potential(qq):
-        a1, a2 = qq[2], qq[2] + qq[3]
-        return g * (m0 * c0 * jnp.cos(a1) + mg * (l0 * jnp.cos(a1) + l_g * jnp.cos(a2)))
-
-    mass = jax.hessian(kinetic)(zero)
-    grav = jax.grad(potential)(jnp.stack([0.0, 0.0, q0, q_g]).astype(dtype))
+    # T = 1/2 u^T M' u over u = [theta_r', theta_l', q0', qG'] (a quadratic form: M' in closed form),
+    # x' = R (theta_r' + theta_l') / 2, the body's COM and the arm's COG moving with x', q0', qG'
+    a1, a2 = q0, q0 + q_g
+    c1, s1, c2, s2 = jnp.cos(a1), jnp.sin(a1), jnp.cos(a2), jnp.sin(a2)
+    half = 0.5 * r
+    e = jnp.stack([half, half, 0.0 * half, 0.0 * half]).astype(dtype)  # x' = e . u
+    zero1 = jnp.zeros((), dtype)
+    a0 = jnp.stack([e + jnp.stack([zero1, zero1, c0 * c1, zero1]), jnp.stack([zero1, zero1, -c0 * s1, zero1])])
+    ag = jnp.stack([e + jnp.stack([zero1, zero1, l0 * c1 + l_g * c2, l_g * c2]),
+                    jnp.stack([zero1, zero1, -(l0 * s1 + l_g * s2), -l_g * s2])])
+    f = jnp.array([0.0, 0.0, 1.0, 1.0], dtype)
+    mass = (2 * mw * jnp.outer(e, e) + iw * jnp.diag(jnp.array([1.0, 1.0, 0.0, 0.0], dtype)) + m0 * a0.T @ a0
+            + i0 * jnp.diag(jnp.array([0.0, 0.0, 1.0, 0.0], dtype)) + mg * ag.T @ ag + i_g * jnp.outer(f, f))
+    # g' = dU/d[theta_r, theta_l, q0, qG] of U = g (m0 c0 cos a1 + mg (l0 cos a1 + l_G cos a2))
+    grav = jnp.stack([zero1, zero1, -g * (m0 * c0 * s1 + mg * (l0 * s1 + l_g * s2)), -g * mg * l_g * s2])
     return Pendulum(mass=mass, gravity=grav)
 
 
@@ -395,17 +406,14 @@ def chain_mass_matrix(geom: Geometry, q: jax.Array) -> jax.Array:
     sum_i m_i Jv_i^T Jv_i + Jw_i^T I_i Jw_i (the wheels excluded).
     """
     rot, _ = joint_frames(geom, q)
-    coms = link_coms(geom, q)
-    jv_q = jax.jacfwd(lambda qq: link_coms(geom, qq))(q)  # (6, 3, 7)
+    coms, jv_q, z = link_com_jacobian(geom, q)  # (6, 3), (6, 3, 7), (7, 3)
     ex = jnp.array([1.0, 0.0, 0.0], q.dtype)
     ez = jnp.array([0.0, 0.0, 1.0], q.dtype)
     jv_x = jnp.broadcast_to(ex, coms.shape)
     jv_phi = jnp.cross(ez, coms)
     jv = jnp.concatenate([jv_x[:, :, None], jv_phi[:, :, None], jv_q], axis=2)  # (6, 3, 9)
-    z = jnp.einsum("iab,ib->ia", rot, geom.joint_axis)  # (7, 3) joint axes in Sigma_R
     frame = np.array(LINK_FRAME)
-    mask = (np.arange(len(CHAIN_JOINTS))[None, :] <= frame[:, None]).astype(float)  # (6, 7)
-    jw_q = jnp.einsum("ij,ja->iaj", jnp.asarray(mask, q.dtype), z)  # (6, 3, 7)
+    jw_q = jnp.einsum("ij,ja->iaj", jnp.asarray(_chain_mask(), q.dtype), z)  # (6, 3, 7)
     jw_phi = jnp.broadcast_to(ez, coms.shape)[:, :, None]
     jw = jnp.concatenate([jnp.zeros_like(jw_phi), jw_phi, jw_q], axis=2)  # translation does not turn
     r = rot[frame]
@@ -413,10 +421,43 @@ def chain_mass_matrix(geom: Geometry, q: jax.Array) -> jax.Array:
     return jnp.einsum("i,iaj,iak->jk", geom.link_mass, jv, jv) + jnp.einsum("iaj,iab,ibk->jk", jw, inertia, jw)
 
 
+def kinetic_q_gradient(geom: Geometry, q: jax.Array, v: jax.Array) -> jax.Array:
+    """dT/dq (7,) of T = 1/2 v^T M(q) v (chain_mass_matrix, v over [x_p, phi, q0..q6]) at fixed v,
+    in closed form: moving joint k turns everything after it rigidly about z_k, so each link's COM
+    moves by z_k x (c_i - p_k), every axis and lever after k by z_k x (.), and its inertia by
+    [z_k]x I - I [z_k]x. The same as jax.grad of the kinetic energy, at a fraction of its cost."""
+    rot, pos = joint_frames(geom, q)
+    coms, jac, z = link_com_jacobian(geom, q)  # (6, 3), (6, 3, 7), (7, 3)
+    mask = jnp.asarray(_chain_mask(), q.dtype)  # (6, 7): joint k moves link i
+    after = jnp.asarray(np.triu(np.ones((7, 7)), 1), q.dtype)  # after[k, j] = 1 for j > k
+    vx, vphi, qd = v[0], v[1], v[2:]
+    ez = jnp.array([0.0, 0.0, 1.0], q.dtype)
+    frame = np.array(LINK_FRAME)
+    inertia = jnp.einsum("iab,ibc,idc->iad", rot[frame], geom.link_inertia, rot[frame])  # (6, 3, 3)
+    # velocities of the COMs and the links
+    vel = vx * jnp.array([1.0, 0.0, 0.0], q.dtype) + vphi * jnp.cross(ez, coms) + jnp.einsum("iaj,j->ia", jac, qd)
+    omega = vphi * ez + jnp.einsum("ij,ja,j->ia", mask, z, qd)  # (6, 3)
+    dcom = jnp.swapaxes(jac, 1, 2)  # (6, 7, 3): d c_i / d q_k
+    # d vel_i / d q_k: the phi column, columns j <= k (z_j x dc_i), columns j > k (rigidly turned)
+    lever = coms[:, None, :] - pos[None, :, :]  # (6, 7, 3): c_i - p_j
+    zxl = jnp.cross(jnp.broadcast_to(z, lever.shape), lever)  # z_j x (c_i - p_j)
+    turned = jnp.cross(z[None, :, None, :], zxl[:, None, :, :])  # (6, k, j, 3): z_k x (z_j x (c_i - p_j))
+    upstream = jnp.cross(z[None, None, :, :], dcom[:, :, None, :])  # (6, k, j, 3): z_j x dc_i(k)
+    w_col = mask[:, None, :] * qd[None, None, :]  # (6, 1, j): q_j' where joint j moves link i
+    dvel = (vphi * jnp.cross(jnp.broadcast_to(ez, dcom.shape), dcom)
+            + jnp.einsum("ikja,ikj->ika", turned, w_col * after[None]) + jnp.einsum("ikja,ikj->ika", upstream, w_col * (1.0 - after[None])))
+    # d omega_i / d q_k = sum_{j > k} q_j' z_k x z_j (where j moves link i)
+    zxz = jnp.cross(z[:, None, :], z[None, :, :])  # (k, j, 3)
+    domega = jnp.einsum("kja,ikj->ika", zxz, w_col * after[None])  # (6, 7, 3)
+    i_omega = jnp.einsum("iab,ib->ia", inertia, omega)
+    dinertia_term = jnp.einsum("ka,ia->ik", z, jnp.cross(i_omega, omega))  # 1/2 w^T ([z_k]x I - I [z_k]x) w
+    per_link = (geom.link_mass[:, None] * jnp.einsum("ia,ika->ik", vel, dvel) + jnp.einsum("ia,ika->ik", i_omega, domega)
+                + dinertia_term)
+    return jnp.sum(mask * per_link, axis=0)
+
+
 def gravity_torques(geom: Geometry, q: jax.Array) -> jax.Array:
-    """Generalised gravity forces dU/dq (7,) of links 0..5 over [q0..q6] (Sigma_R's z is up)."""
-
-    def potential(qq):
-        return geom.gravity * jnp.sum(geom.link_mass * link_coms(geom, qq)[:, 2])
-
-    return jax.grad(potential)(q)
+    """Generalised gravity forces dU/dq (7,) of links 0..5 over [q0..q6] (Sigma_R's z is up):
+    g sum_i m_i (z component of link i's COM Jacobian)."""
+    _, jac, _ = link_com_jacobian(geom, q)
+    return geom.gravity * jnp.einsum("i,ij->j", geom.link_mass, jac[:, 2, :])

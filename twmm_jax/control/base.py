@@ -108,15 +108,16 @@ def reference(
         q0_load = K.jacobian_m(geom, qq)[:, 0] @ load[:3] + jnp.cos(qq[1]) * load[3]
         return K.pendulum_model(geom, q0, qg, lg, i_g).gravity[2] - q0_load
 
-    g0, dg0 = jax.value_and_grad(body_force)(q[0])
+    g0, dg0 = jax.jvp(body_force, (q[0],), (jnp.ones_like(q[0]),))  # forward mode: one scalar input
     pend = K.pendulum_model(geom, q[0], q_g, l_g, i_g)
     # following law (not in the paper): an admittance to the human's force along the heading
     a_des = (f_hum[0] - params.follow_d * v_p) / params.follow_m
     # the pitch whose steady state (q0'' = q_G'' = 0 in eq. 36) accelerates the platform at a_des:
     # 2 M'_0r a / R + g'_0(q0_cmd) = 0, one Newton step from the current pitch (dg0 < 0: unstable)
     q0_cmd = q[0] - (2.0 * pend.mass[2, 0] * a_des / r + g0) / dg0
-    qg_grad = jax.grad(lambda qq: K.second_pendulum(geom, qq)[1])(q)
-    qg_dd = qg_grad[1:5] @ arm_qdd  # q_G'' from the arm's references (velocity terms neglected)
+    # q_G'' from the arm's references (velocity terms neglected): dq_G/dq along [0, q1..4'', 0, 0]
+    direction = jnp.zeros_like(q).at[1:5].set(arm_qdd)
+    qg_dd = jax.jvp(lambda qq: K.second_pendulum(geom, qq)[1], (q,), (direction,))[1]
     total = stabilisation_sum(params, pend, q[0], q_dot[0], q0_cmd, qg_dd, g0)
     diff = w / r * phi_dd  # theta_r'' - theta_l'' = (W / R) phi'', from eq. (13)
     wheel_qdd = jnp.stack([0.5 * (total + diff), 0.5 * (total - diff)])

@@ -162,8 +162,7 @@ def _arm_model_torque(geom: K.Geometry, q: jax.Array, v: jax.Array) -> jax.Array
     The dT/dq term carries the centrifugal forces of the platform's turn and of the arm's own
     motion, which the observer would otherwise report as the human's force.
     """
-    kinetic = lambda qq: 0.5 * v @ K.chain_mass_matrix(geom, qq) @ v  # noqa: E731
-    return K.gravity_torques(geom, q)[1:5] - jax.grad(kinetic)(q)[1:5]
+    return K.gravity_torques(geom, q)[1:5] - K.kinetic_q_gradient(geom, q, v)[1:5]
 
 
 def _init(plant: Plant, params: Params, s: Sensors, load: jax.Array | None = None) -> ControllerState:
