@@ -149,7 +149,7 @@ def _open_loop(robot, sc, n, batches, native_batches, device_name, precision, co
     from mujoco import mjx
     from mujoco import rollout as native
 
-    from twmm_jax import human, sim
+    from twmm_jax import sim
     from twmm_jax import robot as rb
     from twmm_jax.control import params as P
 

@@ -1,6 +1,6 @@
 """python -m sweeps run|summarize: the sweep command.
 
-    python -m sweeps run --out runs/sweep               # the default space (Table IV's gains, v_a, alpha)
+    python -m sweeps run --out runs/sweep               # the default space (the tuner's default parameters)
     python -m sweeps run --space my.toml --out DIR --resume
     python -m sweeps summarize DIR
 """

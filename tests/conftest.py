@@ -30,12 +30,11 @@ def short_scenario():
 
 
 def tuner_config(**tune):
-    """The tuner's resolved configuration for the short task: every tunable field, the paper's base."""
+    """The tuner's resolved configuration for the short task: its default parameters, the paper's base."""
     from tune import config as C
-    from twmm_jax.control import params as P
 
     cfg = C.defaults(gpu=False)
-    names = [n for n in P.FIELDS if n != "q0_weight"]
+    names = list(C.DEFAULT_PARAMS)
     over = {"tune": {"params": names, "horizon": SHORT_STEPS / 1000, "starts": GRAD_BATCH, "optimizer": "sgd",
                      "learning_rate": 1.0, "schedule": "constant", "clip_norm": 1e30, "engine": "c", **tune},
             "scenarios": {"names": ["paper"], "n_random": 0}}

@@ -1,6 +1,5 @@
 """batch.py: a batch through Batched equals the items one by one; chunking pads without changing
 results; failing items are flagged and leave the healthy items' metrics unchanged; bad input."""
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

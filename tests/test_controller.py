@@ -9,7 +9,7 @@ import pytest
 from twmm_jax import kinematics as K
 from twmm_jax import robot as rb
 from twmm_jax.control import arm, base
-from twmm_jax.control import controller as C
+from twmm_jax.control import controller as controller_lib
 from twmm_jax.control import params as P
 
 
@@ -26,7 +26,7 @@ def _sensors(robot, object_speed):
 
 @pytest.fixture(scope="session")
 def controller(robot):
-    return C.make(robot)
+    return controller_lib.make(robot)
 
 
 def _parts(robot, controller):
@@ -106,30 +106,30 @@ def test_saturation_keeps_the_balance_channel_where_it_fits():
     the differential (turn) torque gets what is left; per-joint clipping would lose the balance."""
     balance, turn = 25.0, 500.0
     tau = jnp.array([balance + turn, balance - turn, 70.0, -5.0, 1.0, -30.0])
-    out = np.asarray(C.saturate(tau, *LIMITS, "balance_first"))
+    out = np.asarray(controller_lib.saturate(tau, *LIMITS, "balance_first"))
     assert 0.5 * (out[0] + out[1]) == pytest.approx(balance)
     assert 0.5 * (out[0] - out[1]) == pytest.approx(40.0 - balance)  # the rest of the torque turns
     np.testing.assert_allclose(out[2:], [60.0, -5.0, 1.0, -20.0])  # the arm is clipped per joint
-    per_joint = np.asarray(C.saturate(tau, *LIMITS, "per_joint"))
+    per_joint = np.asarray(controller_lib.saturate(tau, *LIMITS, "per_joint"))
     assert 0.5 * (per_joint[0] + per_joint[1]) == pytest.approx(0.0)  # the balance lost to the turn
     # a balance demand past the limit takes all of it; within the limits nothing changes
-    assert np.asarray(C.saturate(jnp.array([90.0, 70.0, 0, 0, 0, 0.0]), *LIMITS))[:2].tolist() == [40.0, 40.0]
+    assert np.asarray(controller_lib.saturate(jnp.array([90.0, 70.0, 0, 0, 0, 0.0]), *LIMITS))[:2].tolist() == [40.0, 40.0]
     small = jnp.array([3.0, -1.0, 2.0, 0.0, -1.0, 0.5])
-    np.testing.assert_array_equal(np.asarray(C.saturate(small, *LIMITS)), np.asarray(small))
+    np.testing.assert_array_equal(np.asarray(controller_lib.saturate(small, *LIMITS)), np.asarray(small))
 
 
 def test_unlimited_actuators_are_never_clipped(robot):
     from twmm_jax import robot as rb
 
-    plant = C.plant_from_robot(rb.load(variant="ideal"))
+    plant = controller_lib.plant_from_robot(rb.load(variant="ideal"))
     assert np.all(np.isinf(np.asarray(plant.ctrl_high)))
     tau = jnp.array([1e4, -1e4, 500.0, 0.0, 0.0, 0.0])
-    np.testing.assert_array_equal(np.asarray(C.saturate(tau, plant.ctrl_low, plant.ctrl_high)), np.asarray(tau))
+    np.testing.assert_array_equal(np.asarray(controller_lib.saturate(tau, plant.ctrl_low, plant.ctrl_high)), np.asarray(tau))
 
 
 @pytest.mark.parametrize("field,bad,match", [("manipulability", "root", "manipulability reading 'root'"),
                                              ("saturation", "none", "unknown saturation 'none'")])
 def test_bad_design_is_a_one_line_error(robot, field, bad, match):
     with pytest.raises(ValueError, match=match) as e:
-        C.make(robot, C.Design(**{field: bad}))
+        controller_lib.make(robot, controller_lib.Design(**{field: bad}))
     assert "\n" not in str(e.value)

@@ -86,8 +86,11 @@ def test_loss_terms_against_hand_computed_values():
     peak = w.peak_softness * np.log(50 * np.exp(3 / w.peak_softness) + 50 * np.exp(4 / w.peak_softness))
     assert float(terms["peak"]) == pytest.approx(peak / w.peak_scale)
     assert float(terms["stability"]) == pytest.approx(np.sqrt(0.25 * 0.01) / w.balance_scale + 0.25 / w.rate_scale)
-    v_ref = w.v_softness * np.log(99 * np.exp(0.002 / w.v_softness) + np.exp(0.001 / w.v_softness))
-    assert float(terms["configuration"]) == pytest.approx(0.001 / v_ref)
+    moving = np.asarray(tr.k) > 0  # V while moving: the power mean over those rows
+    vm = np.asarray(v)[moving]
+    v_ref = np.mean(vm**w.v_power) ** (1 / w.v_power)
+    hinge = np.log1p(np.exp((0.001 / v_ref - w.configuration_target) / w.configuration_softness))
+    assert float(terms["configuration"]) == pytest.approx(hinge)
     excess = np.log1p(np.exp((0.5 - w.fall_margin) / w.fall_softness))
     assert float(terms["fall"]) == pytest.approx(excess)
     total = sum(getattr(w, k) * float(x) for k, x in terms.items())

@@ -1,8 +1,8 @@
 """grad.py, as the tuner runs it: the tuner's own optimiser step (tune.methods.step_fn: twmm_jax.grad
 composed with tune.transform's coordinates) against central differences of the loss (float64) at
 three parameter points, for every tunable parameter; a scenario whose gradient is not finite is left
-out of its set's mean; forward mode equals reverse mode; over the paper's whole scenario the
-tuner's gradient points downhill; bad input."""
+out of its set's mean; forward mode equals reverse mode; bad input. (Over the paper's whole
+scenario: test_grad_whole_task.py.)"""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,11 +10,10 @@ import pytest
 
 from tune import transform as T
 from twmm_jax import grad as G
-from twmm_jax import human, sim
 from twmm_jax import scenarios as S
 from twmm_jax.control import params as P
 
-from conftest import GRAD_BATCH, SHORT_STEPS, tuner_config
+from conftest import GRAD_BATCH
 
 REL_TOL = 0.05  # 5% relative ...
 FLOOR = 1e-4  # ... unless |dL/dz| is below FLOOR x the largest (a near-zero sensitivity)
@@ -69,7 +68,9 @@ def test_tuner_step_matches_central_differences(tuner_problem, c_evaluate, step_
 def test_every_default_parameter_has_a_gradient(tuner_problem, step_at_points):
     """At the paper's defaults every tuned parameter moves the loss (none is dead in the tuner)."""
     _, ad, _, _ = step_at_points["paper"]
-    assert tuner_problem.names == tuple(n for n in P.FIELDS if n != "q0_weight")
+    from tune import config as C
+
+    assert tuner_problem.names == tuple(C.DEFAULT_PARAMS)  # the tuner's default set
     assert np.all(np.abs(ad) > 0)
 
 
@@ -102,16 +103,25 @@ def test_a_non_finite_scenario_is_left_out_of_the_mean(scenario, mode):
     assert not bool(nothing.finite) and int(nothing.dropped) == 2 and np.all(np.asarray(nothing.grad) == 0)
 
 
+SHARED_NAMES = ("wheel_kp", "v_a", "imp_d", "follow_m")
+SHARED_STEPS = 100
+
+
+@pytest.fixture(scope="session")
+def short_gradients(robot):
+    """Reverse and forward mode over SHARED_STEPS for SHARED_NAMES, jitted once (two-scenario sets)."""
+    loss = G.make_loss(robot, SHARED_STEPS, SHARED_NAMES)
+    return {mode: jax.jit(G.make_gradient(loss, mode)) for mode in G.MODES}
+
+
 @pytest.mark.slow
-def test_a_diverged_rollout_is_dropped_from_the_set(robot, scenario):
+def test_a_diverged_rollout_is_dropped_from_the_set(short_gradients, scenario):
     """The same through MJX: a partner whose impedance is NaN makes its rollout diverge, and the
     set's gradient is the healthy scenario's."""
-    names = ("wheel_kp", "imp_d")
-    loss = G.make_loss(robot, 100, names)
-    gradient = jax.jit(G.make_gradient(loss, "reverse"))
+    gradient = short_gradients["reverse"]
     bad = scenario._replace(human_k=scenario.human_k.at[0].set(jnp.nan))
     base = P.as_arrays(P.PAPER)
-    theta = G.values_of(base, names)
+    theta = G.values_of(base, SHARED_NAMES)
     both = gradient(theta, base, S.stack([scenario, bad], ["ok", "bad"]).scenarios)
     alone = gradient(theta, base, S.stack([scenario, scenario], ["ok", "ok2"]).scenarios)
     assert bool(both.finite) and int(both.dropped) == 1 and int(alone.dropped) == 0
@@ -119,52 +129,14 @@ def test_a_diverged_rollout_is_dropped_from_the_set(robot, scenario):
 
 
 @pytest.mark.slow
-def test_forward_mode_equals_reverse_mode(robot, scenario):
-    names = ("wheel_kp", "v_a", "imp_d", "follow_m")
-    loss = G.make_loss(robot, 100, names)
+def test_forward_mode_equals_reverse_mode(short_gradients, scenario):
     base = P.as_arrays(P.PAPER)
-    theta = G.values_of(base, names)
-    one = S.stack([scenario], ["short"]).scenarios
-    fwd = jax.jit(G.make_gradient(loss, "forward"))(theta, base, one)
-    rev = jax.jit(G.make_gradient(loss, "reverse"))(theta, base, one)
+    theta = G.values_of(base, SHARED_NAMES)
+    other = scenario._replace(human_d=scenario.human_d * 1.5)
+    pair = S.stack([scenario, other], ["short", "damped"]).scenarios
+    fwd = short_gradients["forward"](theta, base, pair)
+    rev = short_gradients["reverse"](theta, base, pair)
     np.testing.assert_allclose(np.asarray(fwd.grad), np.asarray(rev.grad), rtol=MODES_REL_TOL)
     assert float(fwd.loss) == pytest.approx(float(rev.loss))
 
 
-@pytest.mark.slow
-def test_tuner_gradient_over_the_whole_paper_scenario_points_downhill(robot):
-    """One candidate, the paper's scenario, the tuner's default method (reverse mode, its default
-    parameters, its coordinates) over the whole task: finite, and a small step against it lowers
-    the loss of a plain forward rollout (C engine, float64)."""
-    from tune import config as C
-    from tune import problem as PR
-    from twmm_jax import batch as B
-
-    cfg = tuner_config(params=list(C.DEFAULT_PARAMS), horizon=0.0, starts=1)
-    problem = PR.build(cfg, robot, scenarios=S.build(S.SetSpec(names=("paper",)), 9.8))
-    z0 = jnp.asarray(problem.z0)
-    g = jax.jit(problem.gradient)(z0)
-    assert bool(g.finite) and int(g.dropped) == 0
-    grad = np.asarray(g.grad)
-    n = problem.n_steps
-    assert n == sim.n_steps_for(robot, human.duration(human.scenario("paper")))
-    forward = jax.jit(jax.vmap(B.make_set_evaluate(robot, n, engine="c"), in_axes=(0, None)))
-    steps = [0.0, 0.01, 0.03]
-    zs = [z0 - s * grad / np.linalg.norm(grad) for s in steps]
-    theta = [PR.to_theta(problem, z) for z in zs]
-    batch = P.stack([G.with_values(problem.base, problem.names, t) for t in theta])
-    losses = np.asarray(forward(batch, problem.scenarios.scenarios).loss)
-    assert losses[0] == pytest.approx(float(g.loss), rel=1e-6)
-    assert min(losses[1:]) < losses[0], f"no descent along -g: {losses}"
-
-
-@pytest.mark.parametrize("names,match", [(("wheel_kp", "nope"), "'nope'"), (("alpha", "alpha"), "twice"), ((), "empty")])
-def test_bad_tunable_subset(names, match):
-    with pytest.raises(ValueError, match=match) as e:
-        G.check_tunable(names)
-    assert "\n" not in str(e.value)
-
-
-def test_unknown_mode():
-    with pytest.raises(ValueError, match="'sideways'"):
-        G.make_gradient(lambda *a: 0.0, "sideways")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from twmm_jax import robot as rb
-from twmm_jax.control import controller as C
+from twmm_jax.control import controller as controller_lib
 from twmm_jax.control import observers
 from twmm_jax.control import params as P
 
@@ -47,7 +47,7 @@ def test_rtob_estimates_a_known_force_at_the_control_point(robot):
     i = robot.idx
     # a stiff-footed platform (large virtual mass and damping) so the robot stays near its place
     params = P.as_arrays(P.PAPER._replace(follow_m=500.0, follow_d=1000.0))
-    ctl = C.make(robot)
+    ctl = controller_lib.make(robot)
     d = mujoco.MjData(m)
     d.qpos[:] = rb.rest_qpos(robot)
     mujoco.mj_forward(m, d)

@@ -245,4 +245,7 @@ def test_sharded_over_four_host_devices_gives_the_same_rows(mjx_reference, tmp_p
     assert json.loads(pq.read_schema(dataset.parts(out)[0]).metadata[dataset.META_KEY])["device"].startswith("4 x")
     df, ref = dataset.read(out), dataset.read(mjx_reference / "mjx")
     assert list(df["row"]) == list(range(MJX_ROWS))
-    np.testing.assert_allclose(df[list(R.METRIC_COLUMNS)].to_numpy(), ref[list(R.METRIC_COLUMNS)].to_numpy(), rtol=1e-9)
+    # rtol for the metrics, atol for those that are round-off around zero (phi_change: the heading
+    # turns by ~1e-19 rad in 0.1 s; the sharded program may sum in another order)
+    np.testing.assert_allclose(df[list(R.METRIC_COLUMNS)].to_numpy(), ref[list(R.METRIC_COLUMNS)].to_numpy(),
+                               rtol=1e-9, atol=1e-12)

@@ -21,8 +21,8 @@ from tune import optimize as O
 from tune import report as RE
 
 ITERATIONS, STARTS = 4, 2
-COMMON = ["--horizon", "0.3", "--starts", str(STARTS), "--precision", "float64", "--scenarios.n_random", "1",
-          "--evaluate.n_random", "1", "--no-progress"]
+COMMON = ["--horizon", "0.3", "--figure-horizon", "0.3", "--starts", str(STARTS), "--precision", "float64",
+          "--budget", "0", "--scenarios.n_random", "1", "--evaluate.n_random", "1", "--no-progress"]
 TUNE = [sys.executable, "-m", "tune.optimize"]
 
 
@@ -78,7 +78,7 @@ def test_black_box_baselines_spend_the_gradient_runs_rollout_budget(random_run, 
 
 def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
     out, _ = random_run
-    assert EV.main([str(out)]) == 0
+    assert EV.main([str(out), "--horizon", "0.3"]) == 0
     df = pd.read_csv(out / "evaluation.csv")
     assert set(df["params"]) == set(EV.SETS) and set(df["group"]) == set(EV.GROUPS)
     assert (df[df.group == "held_out"].scenarios == 2).all()  # the [evaluate] names and one drawn partner
@@ -91,12 +91,14 @@ def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
         assert pair.loc["mjx", "force_rms"] == pytest.approx(pair.loc["c", "force_rms"], rel=1e-6)
     text = capsys.readouterr().out
     assert "never_reconfigures" in text and "the engines agree" in text
+    for picture in ("paper_vs_tuned.png", "tuned.gif"):  # from the evaluation's own rollouts
+        assert (out / picture).stat().st_size > 0
 
 
 @pytest.fixture(scope="session")
 def gradient_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune") / "gradient"
-    r = _tune([*COMMON, "--iterations", str(ITERATIONS), "--out", str(out), "--no-evaluate"])
+    r = _tune([*COMMON, "--method", "gradient", "--iterations", str(ITERATIONS), "--out", str(out), "--no-evaluate"])
     assert r.returncode == 0, r.stderr
     return out, r
 
@@ -134,7 +136,8 @@ def _wait_for_iterations(out, n, proc, timeout=900):
 def test_sigkill_then_resume_equals_the_uninterrupted_run(gradient_run, tmp_path):
     ref_out, _ = gradient_run
     out = tmp_path / "killed"
-    proc = subprocess.Popen([*TUNE, *COMMON, "--iterations", str(ITERATIONS), "--out", str(out), "--no-evaluate"],
+    proc = subprocess.Popen([*TUNE, *COMMON, "--method", "gradient", "--iterations", str(ITERATIONS), "--out", str(out),
+                             "--no-evaluate"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ)
     _wait_for_iterations(out, 1, proc)
     proc.send_signal(signal.SIGKILL)

@@ -18,7 +18,10 @@ def test_defaults_resolve_for_cpu_and_gpu():
         for n in C.DEFAULT_PARAMS:  # every start lies strictly inside its bounds
             lo, hi = cfg["bounds"][n]
             assert lo < getattr(P.PAPER, n) < hi
-    assert C.defaults(True)["tune"]["starts"] > C.defaults(False)["tune"]["starts"]
+    # a CPU runs the black box on the C engine, a GPU the gradient on MJX, over the whole task
+    assert C.defaults(False)["tune"]["method"] == "cmaes" and C.defaults(True)["tune"]["method"] == "gradient"
+    assert C.defaults(True)["tune"]["horizon"] == 0.0
+    assert {"follow_d", "follow_m", "load_bandwidth"} <= set(C.DEFAULT_PARAMS) and "q0_weight" not in C.DEFAULT_PARAMS
 
 
 def test_file_then_flags_override(tmp_path):

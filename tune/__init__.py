@@ -1,1 +1,2 @@
-"""The tuner: python -m tune.optimize (not built yet: issue 5)."""
+"""The tuner: python -m tune.optimize (search), python -m tune.evaluate (the tuned gains against the
+paper's on the paper's scenario, held-out partners and the range a user meets)."""

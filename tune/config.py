@@ -13,7 +13,8 @@ compilation (every mistake a one-line ValueError naming the key or value).
     starts = 8                   # population of independent starts (vmapped)
     start_spread = 0.3           # their spread around the start, in transformed coordinates
     seed = 0
-    horizon = 0.0                # s; 0: the scenarios' whole length
+    horizon = 0.0                # s trained on; 0: the scenarios' whole length (tune.evaluate judges on the whole)
+    figure_horizon = 0.0         # s of the paper's scenario in paper_vs_tuned.png; 0: the whole scenario
     precision = "float32"
     checkpoint_every = 1
     budget = 0                   # cmaes / random: rollouts; 0: the gradient run's (iterations x starts x scenarios)
@@ -54,9 +55,7 @@ from twmm_jax.control import params as P
 METHODS = ("gradient", "cmaes", "random")
 OPTIMIZERS = ("adam", "adamw", "adabelief", "lion", "rmsprop", "sgd", "nadam", "lamb")
 SCHEDULES = ("constant", "cosine")
-# Table IV's gains, v_a and alpha (the paper's open problem); the rest stay as they are.
-DEFAULT_PARAMS = ("posture_kp", "posture_kv", "wheel_kp", "wheel_kv", "config_kp", "config_kv", "g_dob", "g_rob",
-                  "imp_m", "imp_d", "imp_k", "v_a", "alpha")
+DEFAULT_PARAMS = P.DEFAULT_TUNED  # every gain that shapes the burden or the balance (params.py says why)
 
 
 def _default_bounds(name: str) -> tuple[float, float]:
@@ -76,14 +75,22 @@ DEFAULT_BOUNDS = {n: _default_bounds(n) for n in P.FIELDS}
 TUNE_DEFAULTS: dict[str, Any] = {
     "method": "gradient", "params": list(DEFAULT_PARAMS), "base": "paper", "optimizer": "adam",
     "learning_rate": 0.05, "schedule": "cosine", "clip_norm": 1.0, "iterations": 40, "starts": 8,
-    "start_spread": 0.3, "seed": 0, "horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0,
+    "start_spread": 0.3, "seed": 0, "horizon": 0.0, "figure_horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0,
     "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
 }
-# What a 2-core CPU finishes in about 15 minutes (compilation included); a GPU takes the full size.
-CPU_SIZE = {"tune": {"iterations": 8, "starts": 1}, "scenarios": {"names": ["short"], "n_random": 0},
-            "evaluate": {"names": ["short"], "n_random": 2}}
-GPU_SIZE = {"tune": {"iterations": 60, "starts": 8}, "scenarios": {"names": ["paper"], "n_random": 15},
-            "evaluate": {"names": ["paper", "stop_and_go", "turn", "slow", "fast"], "n_random": 8}}
+# Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
+# x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
+PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
+# What a 2-core CPU finishes in 15 minutes, compilation and evaluation included: CMA-ES on MuJoCo's
+# C engine over the first 20 s of the paper's scenario (the walk, the stop and 15 s of the
+# reconfiguration) with two randomised partners; judged by tune.evaluate on the whole scenario.
+# MJX's gradient on this CPU runs at ~1 % of the C engine's speed (README, "Tuning").
+CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 20.0, "precision": "float64", "budget": 324, "start_spread": 0.5},
+            "scenarios": {"names": ["paper"], "n_random": 2, **PARTNERS},
+            "evaluate": {"n_random": 2}}
+# A GPU takes the full size: the gradient over the paper's whole scenario and 15 partners, 8 starts.
+GPU_SIZE = {"tune": {"iterations": 60, "starts": 8}, "scenarios": {"names": ["paper"], "n_random": 15, **PARTNERS},
+            "evaluate": {"n_random": 8}}
 SECTIONS = ("tune", "bounds", "weights", "controller", "scenarios", "evaluate")
 
 
@@ -138,6 +145,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     _number(t, "clip_norm", positive=True)
     _number(t, "start_spread", positive=False)
     _number(t, "horizon", positive=False)
+    _number(t, "figure_horizon", positive=False)
     for key in ("iterations", "starts", "checkpoint_every"):
         if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 1:
             raise ValueError(f"tune.{key} must be a positive integer, got {t[key]!r}")

@@ -10,9 +10,12 @@ and a controller that never reconfigures (K_p^phi = 0), on four groups of scenar
 Per parameter set and group: the human's burden (RMS |F_hum| averaged over the group, its change
 against the paper's gains, and the peak), stability (balance deviation, fall margin, falls), the
 configuration reached (V at the end over V while moving, settling time) and the loss, run on the
-run's engine. Then the paper's scenario again on both engines (MJX and MuJoCo's C engine) side by
-side: a tuned improvement that holds in one engine only is flagged. Writes DIR/evaluation.csv and
-DIR/engines.csv.
+run's engine over each scenario's whole length (whatever horizon the run trained on). Then the
+paper's scenario again on both engines (MJX and MuJoCo's C engine) side by side: a tuned
+improvement that holds in one engine only is flagged (on a CPU, where MJX is the slow engine, over
+its first CPU_ENGINE_CHECK_S seconds unless --engines-horizon says otherwise). Writes
+DIR/evaluation.csv, DIR/engines.csv, DIR/paper_vs_tuned.png (from the paper group's rollouts) and,
+from the command, DIR/tuned.gif (the tuned gains on the paper's scenario, animated).
 """
 from __future__ import annotations
 
@@ -56,8 +59,9 @@ def _row(group: str, name: str, engine: str, m, loss, cols) -> dict[str, Any]:
     }
 
 
-def _run(robot, cfg, batch, sset, engine: str):
-    """Evaluations (candidates x scenarios) of one scenario set on one engine."""
+def _run(robot, cfg, batch, sset, engine: str, seconds: float, traces: bool = False):
+    """Evaluations (candidates x scenarios) of one scenario set on one engine over `seconds`, and
+    with `traces` the rollouts' traces too."""
     import jax
     import jax.numpy as jnp
 
@@ -65,15 +69,33 @@ def _run(robot, cfg, batch, sset, engine: str):
     from twmm_jax import cost, sim
     from twmm_jax.control import controller as ctl
 
-    n = sim.n_steps_for(robot, cfg["tune"]["horizon"] if cfg["tune"]["horizon"] > 0 else sset.duration)
-    one = B.make_evaluate(robot, n, weights=cost.LossWeights(**cfg["weights"]), engine=engine,
-                          design=ctl.Design(**cfg["controller"]))
+    rollout = sim.make_rollout(robot, sim.n_steps_for(robot, seconds), engine=engine,
+                               controller=ctl.make(robot, ctl.Design(**cfg["controller"])))
+    weights = cost.LossWeights(**cfg["weights"])
+
+    def one(params, sc):
+        trace = rollout(params, sc)
+        ev = B.evaluation_of(trace, robot.dt * sim.DECIMATION, weights)
+        return (ev, trace) if traces else ev
+
     fn = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
     return jax.device_get(fn(batch, jax.tree.map(jnp.asarray, sset.scenarios)))
 
 
-def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, check_engines: bool = True):
-    """(groups DataFrame, engines DataFrame): one row per (group, parameter set[, engine])."""
+# MJX on a CPU runs at about 1 % of the C engine's speed: there, by default, the engine check covers
+# the walk, the stop and the start of the reconfiguration rather than the whole scenario.
+CPU_ENGINE_CHECK_S = 6.0
+
+
+def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, check_engines: bool = True,
+             horizon: float = 0.0, engines_horizon: float | None = None, animate: bool = False):
+    """(groups DataFrame, engines DataFrame): one row per (group, parameter set[, engine]).
+
+    horizon: seconds of every scenario (0: each scenario whole, padded within its batch).
+    engines_horizon: seconds of the paper scenario on both engines (None: the whole scenario, or
+    CPU_ENGINE_CHECK_S on a CPU where MJX is the slow engine; 0: the whole scenario).
+    animate: also write DIR/tuned.gif, the tuned gains on the paper's scenario (side and top views).
+    """
     import jax
     import numpy as np
     import pandas as pd
@@ -87,8 +109,9 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
     best = report.load_best(out)
     robot = robot or rb.load()
     engine = engine or cfg["tune"]["engine"]
+    cpu = jax.default_backend() != "gpu"
     if engine == "auto":
-        engine = "mjx" if jax.default_backend() == "gpu" else "c"
+        engine = "c" if cpu else "mjx"
     g = float(robot.geometry.gravity)
     sets = {
         "paper": S.build(S.SetSpec(names=("paper",)), g),
@@ -98,30 +121,51 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
     }
     cands = candidates(best)
     batch = P.stack(list(cands.values()))
-    # every group in one set: one compiled function, one call
-    labels = [(grp, label) for grp, sset in sets.items() for label in sset.labels]
-    items = [jax.tree.map(lambda a, i=i: a[i], sset.scenarios) for sset in sets.values() for i in range(sset.size)]
-    every = S.stack(items, [f"{grp}:{label}" for grp, label in labels])
-    ev = _run(robot, cfg, batch, every, engine)
-    groups_of = np.array([grp for grp, _ in labels])
-    rows = [_row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], groups_of == grp)
-            for grp in sets for i, name in enumerate(cands)]
+    # groups of about the same length share a batch (one compiled function each): fewer padded steps
+    rows = []
+    for bucket in _buckets(sets):
+        labels = [(grp, label) for grp in bucket for label in sets[grp].labels]
+        items = [jax.tree.map(lambda a, i=i: a[i], sets[grp].scenarios) for grp in bucket for i in range(sets[grp].size)]
+        every = S.stack(items, [f"{grp}:{label}" for grp, label in labels])
+        groups_of = np.array([grp for grp, _ in labels])
+        ev = _run(robot, cfg, batch, every, engine, horizon or every.duration, traces="paper" in bucket)
+        if "paper" in bucket:  # the figure from the same rollouts: the paper's and the tuned gains
+            ev, tr = ev
+            col = int(np.flatnonzero(groups_of == "paper")[0])
+            names = list(cands)
+            tuned = jax.tree.map(lambda a: a[names.index("tuned"), col], tr)
+            report.plot_paper_vs_tuned(
+                {"paper gains": jax.tree.map(lambda a: a[names.index("paper"), col], tr), "tuned": tuned},
+                out / "paper_vs_tuned.png")
+            if animate:
+                from twmm_jax import plots
+
+                plots.animate(tuned, robot, out / "tuned.gif", title="paper scenario, tuned gains")
+        rows += [_row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], groups_of == grp)
+                 for grp in bucket for i, name in enumerate(cands)]
     df = pd.DataFrame(rows)
+    df["group"] = pd.Categorical(df["group"], GROUPS, ordered=True)
+    df = df.sort_values(["group"], kind="stable").reset_index(drop=True)
+    df["group"] = df["group"].astype(str)
     ref = df[df["params"] == "paper"].set_index("group")["force_rms"]
     df["burden_vs_paper"] = df["force_rms"] / df["group"].map(ref) - 1.0
     df.to_csv(out / "evaluation.csv", index=False)
 
     engines = None
     if check_engines:
+        if engines_horizon is None:
+            engines_horizon = CPU_ENGINE_CHECK_S if cpu and not horizon else horizon
+        seconds = engines_horizon or sets["paper"].duration
         picked = {n: cands[n] for n in ("table_iv", "paper", "tuned")}
         small = P.stack(list(picked.values()))
         erows = []
         for eng in ("mjx", "c"):
-            e = _run(robot, cfg, small, sets["paper"], eng)
+            e = _run(robot, cfg, small, sets["paper"], eng, seconds)
             for i, name in enumerate(picked):
                 erows.append(_row("paper", name, eng, jax.tree.map(lambda a, i=i: a[i], e.metrics), e.loss[i],
                                   np.ones(1, bool)))
         engines = pd.DataFrame(erows)
+        engines["seconds"] = float(seconds)
         change = {}
         for eng in ("mjx", "c"):
             d = engines[engines["engine"] == eng].set_index("params")["force_rms"]
@@ -131,6 +175,18 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
         engines["engines_agree"] = abs(change["mjx"] - change["c"]) <= ENGINE_TOL
         engines.to_csv(out / "engines.csv", index=False)
     return df, engines
+
+
+def _buckets(sets) -> list[tuple[str, ...]]:
+    """The groups split into batches of similar duration (within a factor of two of the longest)."""
+    order = sorted(sets, key=lambda grp: -sets[grp].duration)
+    buckets: list[list[str]] = []
+    for grp in order:
+        if buckets and sets[grp].duration * 2 >= sets[buckets[-1][0]].duration:
+            buckets[-1].append(grp)
+        else:
+            buckets.append([grp])
+    return [tuple(b) for b in buckets]
 
 
 def format_table(df) -> str:
@@ -145,10 +201,10 @@ def format_table(df) -> str:
 
 
 def format_engines(df) -> str:
-    lines = [f"paper scenario on both engines: {'params':<10}{'engine':>7}{'RMS|F| N':>9}{'peak N':>8}{'balance':>8}"
-             f"{'falls':>6}{'V end/mv':>9}"]
+    title = f"the paper's scenario ({df.iloc[0].seconds:g} s) on both engines:"
+    lines = [title, f"{'params':<12}{'engine':>7}{'RMS|F| N':>9}{'peak N':>8}{'balance':>8}{'falls':>6}{'V end/mv':>9}"]
     for r in df.itertuples():
-        lines.append(f"{'':<31}{r.params:<10}{r.engine:>7}{r.force_rms:>9.3f}{r.force_peak:>8.1f}{r.balance_rms:>8.3f}"
+        lines.append(f"{r.params:<12}{r.engine:>7}{r.force_rms:>9.3f}{r.force_peak:>8.1f}{r.balance_rms:>8.3f}"
                      f"{r.falls:>6}{r.v_ratio:>9.3f}")
     r = df.iloc[0]
     verdict = "agree" if bool(r.engines_agree) else "DISAGREE: the tuned result holds in one engine only"
@@ -162,6 +218,11 @@ def main(argv=None) -> int:
     ap.add_argument("dir")
     ap.add_argument("--engine", choices=("mjx", "c"), default=None, help="engine of the group table (default: the run's)")
     ap.add_argument("--no-engine-check", action="store_true", help="skip the paper scenario on both engines")
+    ap.add_argument("--horizon", type=float, default=0.0, help="seconds of every scenario (default 0: each whole)")
+    ap.add_argument("--no-animation", action="store_true", help="skip DIR/tuned.gif")
+    ap.add_argument("--engines-horizon", type=float, default=None,
+                    help=f"seconds of the paper scenario on both engines (0: whole; default: whole, or "
+                         f"{CPU_ENGINE_CHECK_S:g} s on a CPU)")
     args = ap.parse_args(argv)
     try:
         out = pathlib.Path(args.dir)
@@ -173,7 +234,10 @@ def main(argv=None) -> int:
 
         precision.set_precision(prec)
         precision.enable_compilation_cache()
-        df, engines = evaluate(out, engine=args.engine, check_engines=not args.no_engine_check)
+        if args.horizon < 0 or (args.engines_horizon is not None and args.engines_horizon < 0):
+            raise ValueError("--horizon and --engines-horizon must be >= 0 seconds")
+        df, engines = evaluate(out, engine=args.engine, check_engines=not args.no_engine_check, horizon=args.horizon,
+                               engines_horizon=args.engines_horizon, animate=not args.no_animation)
         print(format_table(df))
         if engines is not None:
             print(format_engines(engines))

@@ -219,12 +219,21 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     if state["iteration"] < total:
         print(f"stopped after {state['iteration']} of {total} iterations; continue with --resume {out}", file=sys.stderr)
         return 0
-    summary = report.finish(out, cfg, problem, state["history"], robot)
+    summary = report.finish(out, cfg, problem, state["history"], robot, figure=args.no_evaluate)
     print(json.dumps(summary["best"], indent=1))
     if not args.no_evaluate:
         from tune import evaluate as EV
 
-        print(EV.format_table(EV.evaluate(out, robot=robot)))
+        # a run on MJX is checked in MuJoCo's C engine; a run on the C engine already is the C
+        # engine's (tune.evaluate DIR adds MJX, which a CPU runs at ~1 % of the C engine's speed)
+        on_mjx = cfg["tune"]["engine"] == "mjx"
+        df, engines = EV.evaluate(out, robot=robot, check_engines=on_mjx, animate=True)
+        print(EV.format_table(df))
+        if on_mjx:
+            print(EV.format_engines(engines))
+        else:
+            print(f"trained and evaluated in MuJoCo's C engine; `python -m tune.evaluate {out}` adds the paper's "
+                  f"scenario in MJX beside it")
     return 0
 
 

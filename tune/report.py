@@ -8,7 +8,6 @@ from typing import Any
 
 import numpy as np
 
-from tune import config as C
 from twmm_jax.control import params as P
 
 BEST = "best_params.json"
@@ -25,7 +24,10 @@ def tuned_params(cfg: dict[str, Any], best: dict[str, Any]) -> P.Params:
     return P.BASES[cfg["tune"]["base"]]._replace(**{n: best[n] for n in cfg["tune"]["params"]})
 
 
-def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[str, Any]], robot) -> dict[str, Any]:
+def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[str, Any]], robot, *,
+           figure: bool = True) -> dict[str, Any]:
+    """best_params.json, loss_curves.png and (with `figure`) paper_vs_tuned.png; tune.evaluate draws
+    the latter from its own rollouts of the paper's scenario when it follows."""
     best = best_row(history)
     tuned = tuned_params(cfg, best)
     names = cfg["tune"]["params"]
@@ -40,7 +42,9 @@ def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[s
     }
     (out / BEST).write_text(json.dumps(summary, indent=1))
     loss_curves(history, out / "loss_curves.png")
-    paper_vs_tuned(robot, tuned, out / "paper_vs_tuned.png", horizon=cfg["tune"]["horizon"], engine=cfg["tune"]["engine"])
+    if figure:
+        paper_vs_tuned(robot, tuned, out / "paper_vs_tuned.png", horizon=cfg["tune"]["figure_horizon"],
+                       engine=cfg["tune"]["engine"])
     return summary
 
 
@@ -79,22 +83,31 @@ def loss_curves(history: list[dict[str, Any]], path: pathlib.Path) -> pathlib.Pa
     b.set_yscale("log")
     if method == "gradient":
         a.legend(fontsize=7)
-    return plots._save(fig, path)
+    return plots.save(fig, path)
 
 
 def paper_vs_tuned(robot, tuned: P.Params, path: pathlib.Path, horizon: float = 0.0, engine: str = "c") -> pathlib.Path:
     """Human force, balance deviation, V and k on the paper's scenario (its first `horizon` seconds
-    if > 0: the horizon a run trained on), with the working paper gains and the tuned ones (one
-    batch of two on `engine`)."""
+    if > 0, else the whole of it), with the working paper gains and the tuned ones (one batch of two
+    on `engine`)."""
     import jax
 
-    from twmm_jax import human, plots, sim
+    from twmm_jax import human, sim
 
     sc = human.scenario("paper")
     n = sim.n_steps_for(robot, horizon if horizon > 0 else human.duration(sc))
     rollout = jax.jit(jax.vmap(sim.make_rollout(robot, n, engine=engine), in_axes=(0, None)))
     both = rollout(P.stack([P.PAPER, tuned]), sc)
-    runs = {"paper gains": jax.tree.map(lambda a: a[0], both), "tuned": jax.tree.map(lambda a: a[1], both)}
+    return plot_paper_vs_tuned({"paper gains": jax.tree.map(lambda a: a[0], both),
+                                "tuned": jax.tree.map(lambda a: a[1], both)}, path)
+
+
+def plot_paper_vs_tuned(runs: dict[str, Any], path: pathlib.Path) -> pathlib.Path:
+    """The figure of paper_vs_tuned from two traces ({"paper gains": trace, "tuned": trace})."""
+    import jax
+
+    from twmm_jax import plots
+
     plt = plots.plt
     fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
     for label, tr in runs.items():
@@ -108,7 +121,7 @@ def paper_vs_tuned(robot, tuned: P.Params, path: pathlib.Path, horizon: float = 
         ax.set_ylabel(name)
     axes[0].legend()
     axes[-1].set_xlabel("t [s]")
-    return plots._save(fig, path)
+    return plots.save(fig, path)
 
 
-__all__ = ["BEST", "best_row", "finish", "load_best", "loss_curves", "paper_vs_tuned", "tuned_params"]
+__all__ = ["BEST", "best_row", "finish", "load_best", "loss_curves", "paper_vs_tuned", "plot_paper_vs_tuned", "tuned_params"]

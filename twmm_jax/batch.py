@@ -39,12 +39,16 @@ def make_evaluate(
     dt = robot.dt * decimation
 
     def evaluate(params: P.Params, sc: human.Scenario, state0: Any = None) -> Evaluation:
-        trace = rollout(params, sc, state0)
-        terms = cost.loss_terms(trace, weights)
-        return Evaluation(metrics=cost.metrics(trace, dt), loss=cost.combine(terms, weights), terms=terms)
+        return evaluation_of(rollout(params, sc, state0), dt, weights)
 
     evaluate.engine = rollout.engine
     return evaluate
+
+
+def evaluation_of(trace: sim.Trace, dt: float, weights: cost.LossWeights = cost.LossWeights()) -> Evaluation:
+    """A rollout's trace (rows dt apart) reduced to its metrics, loss and loss terms."""
+    terms = cost.loss_terms(trace, weights)
+    return Evaluation(metrics=cost.metrics(trace, dt), loss=cost.combine(terms, weights), terms=terms)
 
 
 # Over a scenario set: the worst case for the extremes, the mean for everything else.
@@ -137,4 +141,4 @@ class Batched:
         return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
-__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "make_evaluate", "make_set_evaluate", "pad"]
+__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "make_evaluate", "make_set_evaluate", "pad"]

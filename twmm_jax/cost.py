@@ -102,7 +102,7 @@ class LossWeights(NamedTuple):
     burden: float = 1.0  # on force_rms / force_scale
     peak: float = 0.5  # on a smooth maximum of |F_hum| / peak_scale (the spikes RMS hides)
     stability: float = 1.0  # on RMS(q0 - q0_cmd) / balance_scale + RMS(q0') / rate_scale
-    configuration: float = 1.0  # on v_end / v_moving: reconfigure after the stop
+    configuration: float = 1.0  # on a hinge past configuration_target of v_end / v_moving: reconfigure after the stop
     fall: float = 10.0  # on the smooth excess of |q0| over the fall margin, and the fall flag
     force_scale: float = 5.0  # N
     peak_scale: float = 20.0  # N
@@ -111,7 +111,11 @@ class LossWeights(NamedTuple):
     rate_scale: float = 0.5  # rad/s
     fall_margin: float = 0.8 * FALL_PITCH  # rad: the pitch penalty starts here
     fall_softness: float = 0.05  # rad
-    v_softness: float = 0.002  # m: resolution of the smooth maximum of V (the moving value)
+    v_power: float = 16.0  # V while moving: the power mean of V over the moving rows (k > 0), a smooth max
+    # "reconfigured": V at the end at most this fraction of V while moving; the hinge's width. Not
+    # reconfiguring (a ratio of ~0.8) then costs ~6, more than the force it saves (~14 N RMS: ~3).
+    configuration_target: float = 0.5
+    configuration_softness: float = 0.05
 
 
 def loss_terms(trace: Trace, weights: LossWeights = LossWeights()) -> dict[str, jax.Array]:
@@ -123,8 +127,8 @@ def loss_terms(trace: Trace, weights: LossWeights = LossWeights()) -> dict[str, 
     dev = trace.q0 - trace.q0_cmd
     stability = (_safe_sqrt(jnp.mean(dev * dev)) / weights.balance_scale
                  + _safe_sqrt(jnp.mean(trace.q0_dot**2)) / weights.rate_scale)
-    v_ref = _smooth_max(trace.manipulability, 1.0 / weights.v_softness)
-    configuration = trace.manipulability[-1] / v_ref
+    ratio = trace.manipulability[-1] / _moving_v(trace, weights.v_power)
+    configuration = jax.nn.softplus((ratio - weights.configuration_target) / weights.configuration_softness)
     excess = jax.nn.softplus((jnp.abs(trace.q0) - weights.fall_margin) / weights.fall_softness)
     fall = jnp.mean(excess) + trace.fallen[-1].astype(trace.q0.dtype)  # the flag: a constant penalty
     return {"burden": burden, "peak": peak, "stability": stability, "configuration": configuration, "fall": fall}
@@ -138,6 +142,20 @@ def combine(terms: dict[str, jax.Array], weights: LossWeights = LossWeights()) -
 def loss(trace: Trace, weights: LossWeights = LossWeights()) -> jax.Array:
     """The scalar loss: weighted burden + stability + configuration + fall terms."""
     return combine(loss_terms(trace, weights), weights)
+
+
+def _moving_v(trace: Trace, power: float) -> jax.Array:
+    """V while the object moved (k > 0, as metrics' v_moving), smoothly: the power mean of V over
+    those rows, scaled by its (constant) maximum so that it is free of V's units and cannot
+    underflow; inf where nothing moved (the ratio is then 0)."""
+    moving = (trace.k > 0.0).astype(trace.manipulability.dtype)
+    scale = jax.lax.stop_gradient(jnp.max(moving * trace.manipulability))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    u = trace.manipulability / scale
+    count = jnp.sum(moving)
+    mean = jnp.sum(moving * u**power) / jnp.where(count > 0, count, 1.0)
+    safe = jnp.where(mean > 0, mean, 1.0)
+    return jnp.where((count > 0) & (mean > 0), scale * safe ** (1.0 / power), jnp.inf)
 
 
 def _safe_sqrt(x: jax.Array) -> jax.Array:

@@ -341,12 +341,12 @@ def horizontal_arm(geom: Geometry, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     rot, pos = joint_frames(geom, q)
     cp = pos[4] + rot[4] @ geom.cp_offset
     ee = pos[6] + rot[6] @ geom.ee_offset
-    l1 = _planar_norm(cp - pos[1])
-    l2 = _planar_norm(ee - cp)
+    l1 = planar_norm(cp - pos[1])
+    l2 = planar_norm(ee - cp)
     return l1, l2
 
 
-def _planar_norm(v: jax.Array) -> jax.Array:
+def planar_norm(v: jax.Array) -> jax.Array:
     """Horizontal length of v, with a safe gradient at zero (MJX math.norm style)."""
     s = v[0] ** 2 + v[1] ** 2
     safe = jnp.where(s > 0, s, 1.0)

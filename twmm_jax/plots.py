@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def _save(fig, path: pathlib.Path) -> pathlib.Path:
+def save(fig, path: pathlib.Path) -> pathlib.Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -37,7 +37,7 @@ def paper_figures(trace, out_dir, *, label: str = "", compare=None, compare_labe
     ax.plot(np.asarray(trace.t), np.asarray(trace.obj_des)[:, 0], ":", color="k", label="desired x_d")
     ax.set(xlabel="time [s]", ylabel="position in W X [m]", title="Fig. 10: position of the object")
     ax.legend(fontsize=8)
-    paths.append(_save(fig, out / "fig10_position.png"))
+    paths.append(save(fig, out / "fig10_position.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.4))
     ax2 = ax.twinx()
@@ -50,7 +50,7 @@ def paper_figures(trace, out_dir, *, label: str = "", compare=None, compare_labe
     ax2.set_ylim(-1.1, 1.1)
     ax.legend(loc="upper left", fontsize=8)
     ax2.legend(loc="upper right", fontsize=8)
-    paths.append(_save(fig, out / "fig11_velocity_k.png"))
+    paths.append(save(fig, out / "fig11_velocity_k.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.4))
     for tr, name, ls in runs:
@@ -60,21 +60,21 @@ def paper_figures(trace, out_dir, *, label: str = "", compare=None, compare_labe
         ax.plot(t, f[:, 1], ls, color="C1", label=f"F_y ({name})")
     ax.set(xlabel="time [s]", ylabel="human force [N]", title="Fig. 12: human force")
     ax.legend(fontsize=8)
-    paths.append(_save(fig, out / "fig12_human_force.png"))
+    paths.append(save(fig, out / "fig12_human_force.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.4))
     for tr, name, ls in runs:
         ax.plot(np.asarray(tr.t), np.degrees(np.asarray(tr.phi)), ls, label=name)
     ax.set(xlabel="time [s]", ylabel="phi [deg]", title="Fig. 13: direction angle of the platform")
     ax.legend(fontsize=8)
-    paths.append(_save(fig, out / "fig13_direction.png"))
+    paths.append(save(fig, out / "fig13_direction.png"))
 
     fig, ax = plt.subplots(figsize=(6, 3.4))
     for tr, name, ls in runs:
         ax.plot(np.asarray(tr.t), np.asarray(tr.manipulability), ls, label=name)
     ax.set(xlabel="time [s]", ylabel="V(q1, q5) [m]", title="Fig. 14: performance index V")
     ax.legend(fontsize=8)
-    paths.append(_save(fig, out / "fig14_manipulability.png"))
+    paths.append(save(fig, out / "fig14_manipulability.png"))
     return paths
 
 
@@ -100,7 +100,7 @@ def sweep_pareto(df, path, *, x: str = "force_rms", y: str = "balance_rms") -> p
     ax.set_xlabel("human burden: RMS |F_hum| [N]" if x == "force_rms" else x)
     ax.set_ylabel("RMS balance deviation q0 - q0_cmd [rad]" if y == "balance_rms" else y)
     ax.legend()
-    return _save(fig, pathlib.Path(path))
+    return save(fig, pathlib.Path(path))
 
 
 def sweep_sensitivity(df, param: str, metrics, path, *, log: bool = False) -> pathlib.Path:
@@ -117,7 +117,7 @@ def sweep_sensitivity(df, param: str, metrics, path, *, log: bool = False) -> pa
         ax.set_ylabel(m)
     if (~ok).any():
         axes[0][0].legend()
-    return _save(fig, pathlib.Path(path))
+    return save(fig, pathlib.Path(path))
 
 
 _CHAIN = ("link1", "link2", "link3", "control_point", "end_effector")  # shoulder ... handled point
@@ -240,4 +240,4 @@ def frame_strip(trace, robot, path, times) -> pathlib.Path:
         ax.plot([des[j, 0]], [des[j, 1]], "x", color="k", ms=7)
         ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal", xticks=[], yticks=[])
         ax.set_title(f"t={t[rows[j]]:.1f} s  k={k[j]:+.1f}\n|F|={f[j]:.1f} N", fontsize=8)
-    return _save(fig, pathlib.Path(path))
+    return save(fig, pathlib.Path(path))

@@ -49,7 +49,7 @@ def object_speed(geom: K.Geometry, q: jax.Array, q_dot: jax.Array, v_p: jax.Arra
     p_ee, v_arm = jax.jvp(lambda qq: K.end_effector(geom, qq), (q,), (q_dot,))
     vx = v_p - phi_dot * p_ee[1] + v_arm[0]
     vy = phi_dot * p_ee[0] + v_arm[1]
-    return K._planar_norm(jnp.stack([vx, vy, 0.0 * vx]))
+    return K.planar_norm(jnp.stack([vx, vy, 0.0 * vx]))
 
 
 def stabilisation_sum(

@@ -45,6 +45,15 @@ TABLE_IV = Params()  # the paper's Table IV, as printed
 # reaches the hard-to-move configuration and settles (about 40 s after the stop).
 PAPER = TABLE_IV._replace(config_kp=1.0e4, config_kv=60.0)
 
+# Every gain that shapes the human's burden or the robot's balance, the tuner's and the sweeps'
+# default set: Table IV's gains, v_a and alpha (the paper's open problem) and the three gains this
+# model adds where the paper is silent (the following law, whose damping sets the walking force,
+# and the load filter). Left out: q0_weight, not a gain but the weight that keeps the passive
+# pendulum joint out of the arm's redundancy resolution (eq. 8); any value >= 1e4 is effectively
+# infinite.
+DEFAULT_TUNED = ("posture_kp", "posture_kv", "wheel_kp", "wheel_kv", "config_kp", "config_kv", "g_dob", "g_rob",
+                 "imp_m", "imp_d", "imp_k", "v_a", "alpha", "follow_m", "follow_d", "load_bandwidth")
+
 # The named starting points: the untuned fields of a tuning run or a sweep, by name.
 BASES = {"paper": PAPER, "table-iv": TABLE_IV}
 
@@ -129,4 +138,4 @@ def batch_size(params: Params) -> int:
     return int(values.pop())
 
 
-__all__ = ["BASES", "Params", "PAPER", "TABLE_IV", "BOUNDS", "FIELDS", "validate", "from_dict", "as_arrays", "stack", "batch_size"]
+__all__ = ["BASES", "DEFAULT_TUNED", "Params", "PAPER", "TABLE_IV", "BOUNDS", "FIELDS", "validate", "from_dict", "as_arrays", "stack", "batch_size"]
