@@ -81,7 +81,8 @@ def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
     assert EV.main([str(out), "--horizon", "0.3"]) == 0
     df = pd.read_csv(out / "evaluation.csv")
     assert set(df["params"]) == set(EV.SETS) and set(df["group"]) == set(EV.GROUPS)
-    assert (df[df.group == "held_out"].scenarios == 2).all()  # the [evaluate] names and one drawn partner
+    held = tomllib.loads((out / O.CONFIG).read_text())["evaluate"]
+    assert (df[df.group == "held_out"].scenarios == len(held["names"]) + 1).all()  # the names and one drawn partner
     assert (df[df.group == "partners"].scenarios == 8).all()
     assert df[df.params == "paper"].burden_vs_paper.abs().max() == pytest.approx(0.0)
     engines = pd.read_csv(out / "engines.csv")
