@@ -28,7 +28,7 @@ def test_reproduce_cli_writes_outputs(tmp_path):
     assert (out / "frames.png").stat().st_size > 0
     gif = Image.open(out / "animation.gif")
     assert gif.n_frames >= 20  # one frame per 50 ms of the 1 s run, or finer
-    assert gif.info["duration"] <= 50
+    assert gif.info["duration"] <= 50  # the GIF's frame interval in ms of simulated time (not a speed)
 
 
 def test_reproduce_cli_unknown_scenario_is_a_one_line_error(tmp_path):
