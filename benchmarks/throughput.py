@@ -60,12 +60,6 @@ def main(argv=None) -> int:
         stats = device.memory_stats() or {}
         return stats.get("peak_bytes_in_use")
 
-    def params_batch(size, seed=0):
-        rng = np.random.default_rng(seed)
-        base = np.array([float(v) for v in P.PAPER])
-        scale = np.exp(0.1 * rng.normal(size=(size, base.size)))
-        return P.Params(*[jnp.asarray(c) for c in (base * scale).T])
-
     rows = []
 
     def timed(fn, *a):
@@ -82,7 +76,7 @@ def main(argv=None) -> int:
                                          ("c", "c-closed-loop", args.c_batches, f"cpu: {os.cpu_count()} threads")):
         fwd = jax.jit(jax.vmap(B.make_evaluate(robot, n, engine=engine), in_axes=(0, None)))
         for b in [int(x) for x in batches.split(",") if x]:
-            first, run = timed(fwd, params_batch(b), sc)
+            first, run = timed(fwd, varied_params(b), sc)
             rows.append(dict(device=where, batch=b, horizon_steps=n, precision=args.precision, mode=mode,
                              compile_s=round(first - run, 2), run_s=round(run, 3), steps_per_s=b * n / run,
                              peak_bytes=peak_memory() if engine == "mjx" else None, command=command))
@@ -100,7 +94,7 @@ def main(argv=None) -> int:
         gradient = G.make_gradient(loss, mode)
         grad_fn = jax.jit(jax.vmap(lambda th, p: gradient(th, p, one_set)))
         for b in [int(x) for x in args.grad_batches.split(",") if x]:
-            pb = params_batch(b, seed=1)
+            pb = varied_params(b, seed=1)
             thetas = jnp.stack([getattr(pb, f) for f in names], axis=1)
             first, run = timed(grad_fn, thetas, pb)
             rows.append(dict(device=device_name, batch=b, horizon_steps=n, precision=args.precision, mode=f"grad-{mode}",
@@ -120,6 +114,19 @@ def main(argv=None) -> int:
 
         pd.DataFrame(rows).to_parquet(args.out.rsplit(".", 1)[0] + ".parquet")
     return 0
+
+
+def varied_params(size: int, seed: int = 0):
+    """`size` parameter sets around the working gains (each field scaled by exp(0.1 N(0, 1)))."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from twmm_jax.control import params as P
+
+    rng = np.random.default_rng(seed)
+    base = np.array([float(v) for v in P.PAPER])
+    scale = np.exp(0.1 * rng.normal(size=(size, base.size)))
+    return P.Params(*[jnp.asarray(c) for c in (base * scale).T])
 
 
 def format_table(rows) -> str:

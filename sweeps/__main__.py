@@ -25,6 +25,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="physics engine: mjx, c (MuJoCo's C engine), auto (mjx on a GPU, c on a CPU)")
     r.add_argument("--devices", type=int, default=None, help="use only this many local devices")
     r.add_argument("--precision", choices=("float32", "float64"), default="float32")
+    r.add_argument("--deterministic", action="store_true",
+                   help="XLA's deterministic GPU kernels: the same rows give the same bits (cost: README)")
     r.add_argument("--resume", action="store_true", help="continue a sweep in --out, skipping rows written")
     r.add_argument("--no-progress", action="store_true")
     s = sub.add_parser("summarize", help="best rows, Pareto front and sensitivity plots of a dataset")
@@ -74,6 +76,7 @@ def _run(args) -> int:
     from twmm_jax import devices as D
     from twmm_jax import precision
 
+    precision.set_deterministic(args.deterministic)
     D.initialize_distributed()
     precision.enable_compilation_cache()  # forward executables only: safe to cache (see precision.py)
     import jax

@@ -28,16 +28,21 @@ def test_tuner_gradient_over_the_whole_paper_scenario_points_downhill(robot):
     cfg = tuner_config(params=list(C.DEFAULT_PARAMS), horizon=0.0, starts=1)
     problem = PR.build(cfg, robot, scenarios=S.build(S.SetSpec(names=("paper",)), 9.8))
     z0 = jnp.asarray(problem.z0)
+    n = problem.n_steps
+    assert n == sim.n_steps_for(robot, human.duration(human.scenario("paper")))
+    steps = [0.0, 0.01, 0.03]
+
+    def candidates(direction):
+        zs = [z0 - s * direction for s in steps]
+        return P.stack([G.with_values(problem.base, problem.names, PR.to_theta(problem, z)) for z in zs])
+
+    # The forward check is compiled ahead of the 50 s gradient: XLA:CPU's compiler once died
+    # (SIGSEGV) compiling it in a worker that held the gradient's program and ~8.6 GB.
+    forward = jax.jit(jax.vmap(B.make_set_evaluate(robot, n, engine="c"), in_axes=(0, None)))
+    forward = forward.lower(candidates(jnp.zeros_like(z0)), problem.scenarios.scenarios).compile()
     g = jax.jit(problem.gradient)(z0)
     assert bool(g.finite) and int(g.dropped) == 0
     grad = np.asarray(g.grad)
-    n = problem.n_steps
-    assert n == sim.n_steps_for(robot, human.duration(human.scenario("paper")))
-    forward = jax.jit(jax.vmap(B.make_set_evaluate(robot, n, engine="c"), in_axes=(0, None)))
-    steps = [0.0, 0.01, 0.03]
-    zs = [z0 - s * grad / np.linalg.norm(grad) for s in steps]
-    theta = [PR.to_theta(problem, z) for z in zs]
-    batch = P.stack([G.with_values(problem.base, problem.names, t) for t in theta])
-    losses = np.asarray(forward(batch, problem.scenarios.scenarios).loss)
+    losses = np.asarray(forward(candidates(jnp.asarray(grad / np.linalg.norm(grad))), problem.scenarios.scenarios).loss)
     assert losses[0] == pytest.approx(float(g.loss), rel=1e-6)
     assert min(losses[1:]) < losses[0], f"no descent along -g: {losses}"

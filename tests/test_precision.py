@@ -30,3 +30,13 @@ def test_set_precision():
     assert jnp.zeros(1).dtype == jnp.float64  # conftest's float64
     with pytest.raises(ValueError, match="'float16'"):
         precision.set_precision("float16")
+
+
+def test_deterministic_sets_xla_flags_before_the_start_and_refuses_after():
+    code = ("import os; os.environ['XLA_FLAGS'] = '--xla_dump_to=/dev/null'; from twmm_jax import precision as p; "
+            "p.set_deterministic(); print(os.environ['XLA_FLAGS'], p.is_deterministic()); "
+            "import jax.numpy as jnp; jnp.ones(1).block_until_ready(); p.set_deterministic(True); "
+            "exec('try:\\n p.set_deterministic(False)\\nexcept RuntimeError as e: print(\\'refused\\')')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[-2:] == ["--xla_dump_to=/dev/null --xla_gpu_deterministic_ops=true True", "refused"]

@@ -65,6 +65,7 @@ def test_bad_flag_is_a_one_line_error_before_compiling(tmp_path, capsys, argv, m
     ("[bounds]\nwheel_kq = [1.0, 2.0]\n", "unknown parameter 'wheel_kq' in [bounds]"),
     ("[tune]\noptimizer = 'adamm'\n", "unknown optimizer 'adamm'"),
     ("[tune\n", "is not valid TOML"),
+    ("[tune]\ndeterministic = 'yes'\n", "tune.deterministic must be true or false, got 'yes'"),
 ])
 def test_bad_config_file_is_a_one_line_error(tmp_path, capsys, text, message):
     f = tmp_path / "c.toml"

@@ -21,6 +21,7 @@ compilation (every mistake a one-line ValueError naming the key or value).
     engine = "auto"              # forward rollouts (cmaes, random, evaluation): mjx | c | auto (c on a CPU)
     gradient_mode = "reverse"    # reverse | forward (the gradient always runs on MJX)
     truncate_every = 0           # stop gradients through the state every N trace rows (0: never)
+    deterministic = false        # XLA's deterministic GPU kernels: the same run gives the same bits (cost: README)
 
     [bounds]                     # per tuned parameter, [low, high] (default: DEFAULT_BOUNDS)
     wheel_kp = [90.0, 9000.0]
@@ -77,6 +78,7 @@ TUNE_DEFAULTS: dict[str, Any] = {
     "learning_rate": 0.05, "schedule": "cosine", "clip_norm": 1.0, "iterations": 40, "starts": 8,
     "start_spread": 0.3, "seed": 0, "horizon": 0.0, "figure_horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0,
     "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
+    "deterministic": False,
 }
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
@@ -149,6 +151,8 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     for key in ("iterations", "starts", "checkpoint_every"):
         if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 1:
             raise ValueError(f"tune.{key} must be a positive integer, got {t[key]!r}")
+    if not isinstance(t["deterministic"], bool):
+        raise ValueError(f"tune.deterministic must be true or false, got {t['deterministic']!r}")
     for key in ("seed", "budget", "truncate_every"):
         if not isinstance(t[key], int) or t[key] < 0:
             raise ValueError(f"tune.{key} must be a non-negative integer, got {t[key]!r}")

@@ -29,7 +29,7 @@ CONFIG = "config.toml"
 
 def _flag_type(default):
     if isinstance(default, bool):
-        return lambda s: s.lower() in ("1", "true", "yes")
+        return _boolean
     if isinstance(default, int):
         return int
     if isinstance(default, float):
@@ -37,6 +37,14 @@ def _flag_type(default):
     if isinstance(default, (list, tuple)):
         return lambda s: [_scalar(x) for x in s.split(",") if x]
     return str
+
+
+def _boolean(s: str) -> bool:
+    if s.lower() in ("1", "true", "yes"):
+        return True
+    if s.lower() in ("0", "false", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
 
 
 def _scalar(s: str):
@@ -149,6 +157,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     t = cfg["tune"]
     from twmm_jax import precision
 
+    precision.set_deterministic(t["deterministic"])
     precision.set_precision(t["precision"])
     if os.environ.get("TWMM_JAX_NO_CACHE") != "1":  # a warm cache turns minutes of compilation into seconds
         precision.enable_compilation_cache()

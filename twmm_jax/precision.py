@@ -16,6 +16,28 @@ def set_precision(precision: str) -> None:
     jax.config.update("jax_enable_x64", precision == "float64")
 
 
+DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
+
+
+def set_deterministic(on: bool = True) -> None:
+    """Make XLA's GPU kernels deterministic (same inputs, same bits: no atomics in scatter-adds and
+    reductions), at the cost measured by `python -m benchmarks.determinism`. XLA reads XLA_FLAGS when
+    its backend starts, so call this before the first computation; once started it raises."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    if on == (DETERMINISTIC_FLAG in flags):
+        return
+    from jax._src import xla_bridge
+
+    if getattr(xla_bridge, "backends_are_initialized", lambda: False)():
+        raise RuntimeError("set_deterministic must run before JAX's first computation (XLA_FLAGS is read at start)")
+    flags = [f for f in flags if f != DETERMINISTIC_FLAG] + ([DETERMINISTIC_FLAG] if on else [])
+    os.environ["XLA_FLAGS"] = " ".join(flags)
+
+
+def is_deterministic() -> bool:
+    return DETERMINISTIC_FLAG in os.environ.get("XLA_FLAGS", "").split()
+
+
 _MIN_COMPILE_TIME = "jax_persistent_cache_min_compile_time_secs"
 _read_only = False  # set once by enable_compilation_cache(writes=False); later calls keep it
 
