@@ -1,5 +1,6 @@
 """batch.py: a batch through Batched equals the items one by one; chunking pads without changing
 results; failing items are flagged and leave the healthy items' metrics unchanged; bad input."""
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -60,3 +61,21 @@ def test_mismatched_batch_is_an_error(c_evaluate, scenario):
         c_evaluate(batch, scenario)
     with pytest.raises(ValueError, match="chunk_size must be a positive"):
         c_evaluate(P.stack(_batch(2)), scenario, chunk_size=0)
+
+
+def test_evaluation_over_rows_judges_each_scenario_over_its_own_length():
+    from test_cost import _trace
+
+    traces = [[_trace(n=120, seed=3 * c + j) for j in range(3)] for c in range(2)]  # 2 candidates x 3 scenarios
+    batched = jax.tree.map(lambda *a: jnp.stack(a), *[jax.tree.map(lambda *b: jnp.stack(b), *row) for row in traces])
+    rows = [120, 50, 80]
+    ev = B.evaluation_over_rows(batched, 0.01, rows)
+    for c in range(2):
+        for j, n in enumerate(rows):
+            alone = B.evaluation_of(jax.tree.map(lambda a: a[:n], traces[c][j]), 0.01)
+            assert ev.loss[c, j] == pytest.approx(float(alone.loss), rel=1e-12)
+            assert ev.metrics.force_rms[c, j] == pytest.approx(float(alone.metrics.force_rms), rel=1e-12)
+            assert ev.metrics.fell[c, j] == float(alone.metrics.fell)
+    assert ev.metrics.fell[0, 1] == 0.0 and ev.metrics.fell[0, 0] == 1.0  # the fall lies in the last rows only
+    with pytest.raises(ValueError, match="do not fit"):
+        B.evaluation_over_rows(batched, 0.01, [121, 50, 80])

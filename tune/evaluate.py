@@ -91,7 +91,8 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
              horizon: float = 0.0, engines_horizon: float | None = None, animate: bool = False):
     """(groups DataFrame, engines DataFrame): one row per (group, parameter set[, engine]).
 
-    horizon: seconds of every scenario (0: each scenario whole, padded within its batch).
+    horizon: seconds of every scenario (0: each scenario whole: a batch runs to its longest, and
+    each scenario is judged over its own length).
     engines_horizon: seconds of the paper scenario on both engines (None: the whole scenario, or
     CPU_ENGINE_CHECK_S on a CPU where MJX is the slow engine; 0: the whole scenario).
     animate: also write DIR/tuned.gif, the tuned gains on the paper's scenario (side and top views).
@@ -100,6 +101,8 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
     import numpy as np
     import pandas as pd
 
+    from twmm_jax import batch as B
+    from twmm_jax import cost, sim
     from twmm_jax import robot as rb
     from twmm_jax import scenarios as S
     from twmm_jax.control import params as P
@@ -126,11 +129,15 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
     for bucket in _buckets(sets):
         labels = [(grp, label) for grp in bucket for label in sets[grp].labels]
         items = [jax.tree.map(lambda a, i=i: a[i], sets[grp].scenarios) for grp in bucket for i in range(sets[grp].size)]
-        every = S.stack(items, [f"{grp}:{label}" for grp, label in labels])
+        own = [sets[grp].durations[i] for grp in bucket for i in range(sets[grp].size)]
+        every = S.stack(items, [f"{grp}:{label}" for grp, label in labels], durations=own)
         groups_of = np.array([grp for grp, _ in labels])
-        ev = _run(robot, cfg, batch, every, engine, horizon or every.duration, traces="paper" in bucket)
+        ev, tr = _run(robot, cfg, batch, every, engine, horizon or every.duration, traces=True)
+        if not horizon:
+            ev = B.evaluation_over_rows(tr, robot.dt * sim.DECIMATION,
+                                        [sim.n_steps_for(robot, d) // sim.DECIMATION for d in every.durations],
+                                        cost.LossWeights(**cfg["weights"]))
         if "paper" in bucket:  # the figure from the same rollouts: the paper's and the tuned gains
-            ev, tr = ev
             col = int(np.flatnonzero(groups_of == "paper")[0])
             names = list(cands)
             tuned = jax.tree.map(lambda a: a[names.index("tuned"), col], tr)

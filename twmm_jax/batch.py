@@ -51,6 +51,28 @@ def evaluation_of(trace: sim.Trace, dt: float, weights: cost.LossWeights = cost.
     return Evaluation(metrics=cost.metrics(trace, dt), loss=cost.combine(terms, weights), terms=terms)
 
 
+def evaluation_over_rows(trace: sim.Trace, dt: float, rows, weights: cost.LossWeights = cost.LossWeights()) -> Evaluation:
+    """Evaluations of traces batched (candidates, scenarios, time, ...), scenario j's over its first
+    rows[j] rows only: a batch of scenarios runs to its longest, and the rows past a shorter one's
+    end are a longer hold that scenario does not have. One compiled reduction per distinct length;
+    returns numpy arrays of shape (candidates, scenarios, ...)."""
+    import numpy as np
+
+    rows = [int(r) for r in rows]
+    if len(rows) != trace.t.shape[1] or min(rows) < 1 or max(rows) > trace.t.shape[2]:
+        raise ValueError(f"rows {rows} do not fit traces of {trace.t.shape[1]} scenarios x {trace.t.shape[2]} rows")
+    fn = jax.jit(jax.vmap(jax.vmap(lambda tr: evaluation_of(tr, dt, weights))))
+    out = None
+    for n in sorted(set(rows)):
+        cols = [j for j, r in enumerate(rows) if r == n]
+        ev = jax.device_get(fn(jax.tree.map(lambda a: a[:, cols, :n], trace)))
+        if out is None:
+            out = jax.tree.map(lambda a: np.empty((a.shape[0], len(rows)) + a.shape[2:], a.dtype), ev)
+        for o, e in zip(jax.tree.leaves(out), jax.tree.leaves(ev)):
+            o[:, cols] = e
+    return out
+
+
 # Over a scenario set: the worst case for the extremes, the mean for everything else.
 WORST = ("force_peak", "balance_max", "lean_max", "fell", "diverged", "settle_time")
 BEST = ("fall_margin",)
@@ -141,4 +163,4 @@ class Batched:
         return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
-__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "make_evaluate", "make_set_evaluate", "pad"]
+__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "evaluation_over_rows", "make_evaluate", "make_set_evaluate", "pad"]

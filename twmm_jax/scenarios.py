@@ -29,6 +29,7 @@ class ScenarioSet(NamedTuple):
     scenarios: human.Scenario
     labels: tuple[str, ...]
     duration: float  # s: the longest scenario's (padding knots lie past every scenario's end)
+    durations: tuple[float, ...] = ()  # s: each scenario's own length (its last knot before padding)
 
     @property
     def size(self) -> int:
@@ -87,13 +88,17 @@ def pad_knots(sc: human.Scenario, n_knots: int) -> human.Scenario:
     return sc._replace(t_knots=jnp.asarray(t, sc.t_knots.dtype), v_knots=jnp.asarray(v, sc.v_knots.dtype))
 
 
-def stack(items: Sequence[human.Scenario], labels: Sequence[str]) -> ScenarioSet:
-    """Stack scenarios (padded to one knot count) into a ScenarioSet."""
-    duration = max(human.duration(s) for s in items)
+def stack(items: Sequence[human.Scenario], labels: Sequence[str],
+          durations: Sequence[float] | None = None) -> ScenarioSet:
+    """Stack scenarios (padded to one knot count) into a ScenarioSet. `durations`: the items' own
+    lengths where they were padded before (default: each item's last knot)."""
+    own = tuple(float(d) for d in durations) if durations is not None else tuple(human.duration(s) for s in items)
+    if len(own) != len(items):
+        raise ValueError(f"{len(own)} durations for {len(items)} scenarios")
     n = max(int(np.size(s.t_knots)) for s in items)
     padded = [pad_knots(s, n) for s in items]
     batch = jax.tree.map(lambda *a: jnp.stack(a), *padded)
-    return ScenarioSet(batch, tuple(labels), duration)
+    return ScenarioSet(batch, tuple(labels), max(own), own)
 
 
 def build(spec: SetSpec, gravity: float) -> ScenarioSet:
