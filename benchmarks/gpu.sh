@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU measurements of the README, by stage, on a machine with one GPU and no MuJoCo installed:
-#   bash benchmarks/gpu.sh throughput|sweep|tune   (results under $OUT, default ./gpu_out)
+#   bash benchmarks/gpu.sh core|throughput|sweep|tune   (results under $OUT, default ./gpu_out)
 # Wheels for the device's Python (mujoco, mujoco-mjx, cma, ...) in .whl/ are installed with
 # --target, as the device's README says; each command has its own time limit and writes as it goes.
 set -u
