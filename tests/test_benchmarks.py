@@ -1,4 +1,5 @@
-"""The benchmark scripts run once at a tiny size, so that they cannot rot (no timing is asserted)."""
+"""The benchmark scripts run once at a tiny size, so that they cannot rot (no timing is asserted);
+engines_agree's comparison on a hand-made pair."""
 import json
 
 import pandas as pd
@@ -27,3 +28,28 @@ def test_grad_check_runs_at_a_tiny_size(tmp_path):
     rows = json.loads(out.read_text())
     assert [r["steps"] for r in rows] == [20, 40]
     assert all(r["finite"] and r["cosine"] > 0.99 for r in rows)
+
+
+def test_engines_agree_compares_the_rows_both_hold():
+    from benchmarks import engines_agree as EA
+
+    cols = {m: [1.0, 2.0, 4.0] for m in EA.METRICS}
+    a = pd.DataFrame({**cols, "fell": [0.0, 1.0, 0.0]}, index=[0, 1, 2])
+    b = a.copy().loc[[0, 1]]
+    b.loc[1, "force_rms"] = 2.2  # 10 % off in one row
+    b.loc[1, "fell"] = 0.0
+    n, falls, stats = EA.compare(a, b)
+    assert (n, falls) == (2, 1)
+    assert stats["force_rms"][0] == pytest.approx(0.1) and stats["force_rms"][1] == pytest.approx(0.05)
+    assert stats["loss"] == (0.0, 0.0)
+
+
+@pytest.mark.slow
+def test_determinism_runs_at_a_tiny_size_and_the_cpu_repeats_bit_for_bit(tmp_path):
+    from benchmarks import determinism
+
+    out = tmp_path / "d.json"  # float64, the suite's precision (the script sets it for the process)
+    assert determinism.main(["--batch", "2", "--horizon", "0.05", "--repeats", "2", "--precision", "float64",
+                             "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())
+    assert len(rows) == 1 and rows[0]["rows_differing"] == 0 and rows[0]["max_abs_diff"] == 0.0
