@@ -13,30 +13,30 @@ export PYTHONPATH=$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1
 log="$OUT/$1.log"
 run() { local limit=$1; shift; echo "+ $* (limit ${limit}s) $(date -u +%T)" >>"$log"; timeout "$limit" "$@" >>"$log" 2>&1; echo "rc=$? $(date -u +%T)" >>"$log"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv >>"$log" 2>&1
+# The measurements more than one stage takes: the 16 rows that benchmarks.engines_agree sets beside
+# the C engine's, the forward rows of the README's GPU table, and the 10,000-row sweep.
+mjx16() { run "$1" python3 -m sweeps run --out /tmp/sweep16_f64 --rows 16 --chunk-size 16 --engine mjx --precision float64 --no-progress; }
+forward() { run "$1" python3 -m benchmarks.throughput --batches "$2" --horizon 1 --open-loop-batches 4096 --grad-batches "" --out "$3"; }
+sweep10k() { run "$1" python3 -m sweeps run --out "$2" --rows 10000 --no-progress; }
+to_parquet() { python3 -c "import pandas as pd, sys; pd.read_parquet(sys.argv[1]).to_parquet(sys.argv[2])" "$1" "$2" >>"$log" 2>&1; }
 case "$1" in
-  core)  # what one short call can hold: the MJX rows beside the C engine's, table 1's forward rows, the 10,000-row sweep
-    run 100 python3 -m sweeps run --out /tmp/sweep16_f64 --rows 16 --chunk-size 16 --engine mjx --precision float64 --no-progress
-    python3 -c "import pandas as pd, sys; pd.read_parquet(sys.argv[1]).to_parquet(sys.argv[2])" /tmp/sweep16_f64 "$OUT/sweep16_f64.parquet" >>"$log" 2>&1
-    run 180 python3 -m benchmarks.throughput --batches 1024,16384,65536 --horizon 1 --open-loop-batches 4096 \
-      --grad-batches "" --out /tmp/forward.json
-    cp /tmp/forward.json "$OUT/"
-    run 150 python3 -m sweeps run --out "$OUT/sweep10k" --rows 10000 --no-progress ;;
+  core)  # what one short call can hold
+    mjx16 100; to_parquet /tmp/sweep16_f64 "$OUT/sweep16_f64.parquet"
+    forward 180 1024,16384,65536 /tmp/forward.json; cp /tmp/forward.json "$OUT/"
+    sweep10k 150 "$OUT/sweep10k" ;;
   throughput)
-    run 240 python3 -m benchmarks.throughput --batches 1,1024,16384,65536 --horizon 1 --open-loop-batches 4096 \
-      --grad-batches "" --out "$OUT/forward.json"
+    forward 240 1,1024,16384,65536 "$OUT/forward.json"
     run 70 python3 -m benchmarks.throughput --batches 1024 --horizon 1 --grad-batches "" --precision float64 \
       --out "$OUT/forward64.json"
     run 80 python3 -m benchmarks.determinism --batch 4096 --horizon 10 --repeats 3 --out "$OUT/det_off.json"
     run 80 python3 -m benchmarks.determinism --batch 4096 --horizon 10 --repeats 3 --deterministic --out "$OUT/det_on.json" ;;
   sweep)
-    run 240 python3 -m sweeps run --out /tmp/sweep10k --rows 10000 --no-progress
+    sweep10k 240 /tmp/sweep10k
     run 60 python3 -m sweeps summarize /tmp/sweep10k
     cp /tmp/sweep10k/_summary/pareto.png "$OUT/" 2>>"$log"
     run 90 python3 -m sweeps run --out /tmp/sweep1024 --rows 1024 --engine mjx --no-progress
-    run 100 python3 -m sweeps run --out /tmp/sweep16_f64 --rows 16 --chunk-size 16 --engine mjx --precision float64 --no-progress
-    for d in sweep10k sweep1024 sweep16_f64; do
-      python3 -c "import pandas as pd, sys; pd.read_parquet(sys.argv[1]).to_parquet(sys.argv[2])" /tmp/$d "$OUT/$d.parquet" >>"$log" 2>&1
-    done
+    mjx16 100
+    for d in sweep10k sweep1024 sweep16_f64; do to_parquet /tmp/$d "$OUT/$d.parquet"; done
     run 200 python3 -m benchmarks.throughput --batches "" --grad-batches 256 --horizon 1 --out "$OUT/grad.json" ;;
   tune)
     run 500 python3 -m tune.optimize --out /tmp/tune_gpu --iterations 2 --no-evaluate --no-progress
