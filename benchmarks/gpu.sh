@@ -39,7 +39,7 @@ case "$1" in
     for d in sweep10k sweep1024 sweep16_f64; do to_parquet /tmp/$d "$OUT/$d.parquet"; done
     run 200 python3 -m benchmarks.throughput --batches "" --grad-batches 256 --horizon 1 --out "$OUT/grad.json" ;;
   tune)
-    run 500 python3 -m tune.optimize --out /tmp/tune_gpu --iterations 2 --no-evaluate --no-progress
-    cp /tmp/tune_gpu/history.parquet "$OUT/tune_history.parquet" 2>>"$log" ;;
+    # straight under $OUT: its checkpoint and history (written every iteration) come back if cut off
+    run "${TUNE_LIMIT:-480}" python3 -m tune.optimize --out "$OUT/tune_gpu" --iterations 2 --no-evaluate --no-progress ;;
   *) echo "unknown stage $1" >&2; exit 2 ;;
 esac
