@@ -1,48 +1,77 @@
 """The tuner's gradient over the paper's whole scenario (the acceptance of the tuning issue): one
 candidate, one scenario, the tuner's default parameters, coordinates and method (reverse mode over
 the full 50 s task): finite, and a small step against it lowers the loss of a plain forward
-rollout in MuJoCo's C engine. Its own file so that the suite's workers can run it beside the rest
-of test_grad.py."""
-import jax
-import jax.numpy as jnp
-import numpy as np
+rollout in MuJoCo's C engine.
+
+It runs in a fresh process (this file as a script): XLA:CPU's compiler died (SIGSEGV) compiling
+this gradient inside a long-lived pytest worker twice, after that worker had compiled other tests'
+programs, and never in a fresh process, the way the CLIs' own runs are tested."""
+import json
+import os
+import subprocess
+import sys
+
 import pytest
 
-from twmm_jax import grad as G
-from twmm_jax import human, sim
-from twmm_jax import scenarios as S
-from twmm_jax.control import params as P
 
-from conftest import tuner_config
+def check(out_path: str) -> None:
+    """The gradient, and the forward losses along it, written to out_path as JSON."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
 
-
-@pytest.mark.slow
-def test_tuner_gradient_over_the_whole_paper_scenario_points_downhill(robot):
-    """One candidate, the paper's scenario, the tuner's default method (reverse mode, its default
-    parameters, its coordinates) over the whole task: finite, and a small step against it lowers
-    the loss of a plain forward rollout (C engine, float64)."""
+    from conftest import tuner_config  # also the suite's precision (float64) and cache set-up
     from tune import config as C
     from tune import problem as PR
     from twmm_jax import batch as B
+    from twmm_jax import grad as G
+    from twmm_jax import human, sim
+    from twmm_jax import robot as rb
+    from twmm_jax import scenarios as S
+    from twmm_jax.control import params as P
 
+    robot = rb.load()
     cfg = tuner_config(params=list(C.DEFAULT_PARAMS), horizon=0.0, starts=1)
     problem = PR.build(cfg, robot, scenarios=S.build(S.SetSpec(names=("paper",)), 9.8))
     z0 = jnp.asarray(problem.z0)
     n = problem.n_steps
-    assert n == sim.n_steps_for(robot, human.duration(human.scenario("paper")))
     steps = [0.0, 0.01, 0.03]
 
     def candidates(direction):
         zs = [z0 - s * direction for s in steps]
         return P.stack([G.with_values(problem.base, problem.names, PR.to_theta(problem, z)) for z in zs])
 
-    # The forward check is compiled ahead of the 50 s gradient: XLA:CPU's compiler once died
-    # (SIGSEGV) compiling it in a worker that held the gradient's program and ~8.6 GB.
     forward = jax.jit(jax.vmap(B.make_set_evaluate(robot, n, engine="c"), in_axes=(0, None)))
     forward = forward.lower(candidates(jnp.zeros_like(z0)), problem.scenarios.scenarios).compile()
     g = jax.jit(problem.gradient)(z0)
-    assert bool(g.finite) and int(g.dropped) == 0
     grad = np.asarray(g.grad)
-    losses = np.asarray(forward(candidates(jnp.asarray(grad / np.linalg.norm(grad))), problem.scenarios.scenarios).loss)
-    assert losses[0] == pytest.approx(float(g.loss), rel=1e-6)
+    finite = bool(g.finite) and bool(np.all(np.isfinite(grad)))
+    losses = []
+    if finite and np.linalg.norm(grad) > 0:
+        direction = jnp.asarray(grad / np.linalg.norm(grad))
+        losses = [float(x) for x in np.asarray(forward(candidates(direction), problem.scenarios.scenarios).loss)]
+    with open(out_path, "w") as f:
+        json.dump({"n_steps": n, "paper_steps": sim.n_steps_for(robot, human.duration(human.scenario("paper"))),
+                   "finite": finite, "dropped": int(g.dropped), "loss": float(g.loss),
+                   "grad_norm": float(np.linalg.norm(grad)), "losses": losses}, f)
+
+
+@pytest.mark.slow
+def test_tuner_gradient_over_the_whole_paper_scenario_points_downhill(tmp_path):
+    """One candidate, the paper's scenario, the tuner's default method (reverse mode, its default
+    parameters, its coordinates) over the whole task: finite, and a small step against it lowers
+    the loss of a plain forward rollout (C engine, float64)."""
+    out = tmp_path / "gradient.json"
+    r = subprocess.run([sys.executable, __file__, str(out)], capture_output=True, text=True, timeout=3600,
+                       env=os.environ)
+    assert r.returncode == 0, r.stderr[-4000:]
+    res = json.loads(out.read_text())
+    assert res["n_steps"] == res["paper_steps"]  # the whole task
+    assert res["finite"] and res["dropped"] == 0
+    losses = res["losses"]
+    assert losses[0] == pytest.approx(res["loss"], rel=1e-6)  # the C engine's forward loss is the gradient's
     assert min(losses[1:]) < losses[0], f"no descent along -g: {losses}"
+
+
+if __name__ == "__main__":
+    check(sys.argv[1])
