@@ -3,9 +3,9 @@ candidate, one scenario, the tuner's default parameters, coordinates and method 
 the full 50 s task): finite, and a small step against it lowers the loss of a plain forward
 rollout in MuJoCo's C engine.
 
-It runs in a fresh process (this file as a script): XLA:CPU's compiler died (SIGSEGV) compiling
-this gradient inside a long-lived pytest worker twice, after that worker had compiled other tests'
-programs, and never in a fresh process, the way the CLIs' own runs are tested."""
+The check runs in a fresh process (this file as a script), as the CLIs' tests run theirs:
+XLA:CPU's compiler died (SIGSEGV) compiling this gradient twice inside a long-lived pytest worker
+that had compiled other tests' programs, and never in a fresh process."""
 import json
 import os
 import subprocess
@@ -32,7 +32,7 @@ def check(out_path: str) -> None:
 
     robot = rb.load()
     cfg = tuner_config(params=list(C.DEFAULT_PARAMS), horizon=0.0, starts=1)
-    problem = PR.build(cfg, robot, scenarios=S.build(S.SetSpec(names=("paper",)), 9.8))
+    problem = PR.build(cfg, robot, scenarios=S.build(S.SetSpec(names=("paper",)), float(robot.geometry.gravity)))
     z0 = jnp.asarray(problem.z0)
     n = problem.n_steps
     steps = [0.0, 0.01, 0.03]

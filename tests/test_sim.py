@@ -51,7 +51,8 @@ def test_paper_scenario_reproduces_figs_11_to_14(paper_c):
 def test_every_scenario_starts_in_equilibrium(robot):
     """The first REST_WINDOW s of every named scenario and of randomised partners: the object
     still and the human's force near zero (the configuration control acts from t = 0)."""
-    sets = [S.build(S.SetSpec(names=tuple(human.SCENARIOS)), 9.8), S.partner_range(9.8)]
+    g = float(robot.geometry.gravity)
+    sets = [S.build(S.SetSpec(names=tuple(human.SCENARIOS)), g), S.partner_range(g)]
     items = [jax.tree.map(lambda a, i=i: a[i], st.scenarios) for st in sets for i in range(st.size)]
     every = S.stack(items, [f"{i}" for i in range(len(items))])
     n = sim.n_steps_for(robot, REST_WINDOW)
