@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     ap.add_argument("--horizons", default="0.5,1,2,4,9.33,0", help="seconds (0: the whole scenario)")
     ap.add_argument("--precision", default="float64", choices=("float32", "float64"),
                     help="of the gradient (the differences are always float64)")
-    ap.add_argument("--params", default="", help="comma-separated tuned parameters (default: the tuner's)")
+    ap.add_argument("--params", default="", help="comma-separated tuned parameters (default: every tunable one)")
     ap.add_argument("--n-random", type=int, default=0, help="randomised partners beside the paper's scenario")
     ap.add_argument("--truncate-every", type=int, default=0, help="stop gradients every N trace rows (0: never)")
     ap.add_argument("--rel-step", type=float, default=1e-5)
@@ -41,7 +41,6 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from tune import config as C
     from twmm_jax import cost, human, sim
     from twmm_jax import devices as D
     from twmm_jax import grad as G
@@ -50,7 +49,7 @@ def main(argv=None) -> int:
     from twmm_jax.control import params as P
 
     robot = rb.load()
-    names = G.check_tunable(tuple(x for x in args.params.split(",") if x) or tuple(C.DEFAULT_PARAMS))
+    names = G.check_tunable(tuple(x for x in args.params.split(",") if x) or P.TUNABLE)
     sset = S.build(S.SetSpec(names=("paper",), n_random=args.n_random), float(robot.geometry.gravity))
     full = human.duration(human.scenario("paper"))
     horizons = sorted({sim.n_steps_for(robot, float(x) if float(x) > 0 else full) for x in args.horizons.split(",") if x})

@@ -40,7 +40,6 @@ def main(argv=None) -> int:
     precision.set_precision(args.precision)
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from twmm_jax import batch as B
     from twmm_jax import grad as G

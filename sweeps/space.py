@@ -70,10 +70,10 @@ class Space(NamedTuple):
     controller: dict = {}  # control.Design fields (a plain dict: the space hashes as JSON)
 
 
-# The tuner's default parameters (params.DEFAULT_TUNED). The gains span x1/2 to x2 of the working
+# Every tunable parameter (params.TUNABLE). The gains span x1/2 to x2 of the working
 # (PAPER) values on a log scale; v_a walking speeds from 2 to 20 cm/s; alpha a switch 1/alpha wide
 # from 33 mm/s to 0.3 mm/s.
-_GAINS = tuple(n for n in P.DEFAULT_TUNED if n not in ("v_a", "alpha"))
+_GAINS = tuple(n for n in P.TUNABLE if n not in ("v_a", "alpha"))
 
 
 def default_space(rows: int = 1024) -> Space:

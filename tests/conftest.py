@@ -30,11 +30,13 @@ def short_scenario():
 
 
 def tuner_config(**tune):
-    """The tuner's resolved configuration for the short task: its default parameters, the paper's base."""
+    """The tuner's resolved configuration for the short task: every tunable parameter (the default
+    set and the rest), the paper's base."""
     from tune import config as C
+    from twmm_jax.control import params as P
 
     cfg = C.defaults(gpu=False)
-    names = list(C.DEFAULT_PARAMS)
+    names = list(P.TUNABLE)
     over = {"tune": {"params": names, "horizon": SHORT_STEPS / 1000, "starts": GRAD_BATCH, "optimizer": "sgd",
                      "learning_rate": 1.0, "schedule": "constant", "clip_norm": 1e30, "engine": "c", **tune},
             "scenarios": {"names": ["paper"], "n_random": 0}}

@@ -65,12 +65,14 @@ def test_tuner_step_matches_central_differences(tuner_problem, c_evaluate, step_
 
 
 @pytest.mark.slow
-def test_every_default_parameter_has_a_gradient(tuner_problem, step_at_points):
-    """At the paper's defaults every tuned parameter moves the loss (none is dead in the tuner)."""
+def test_every_tunable_parameter_has_a_gradient(tuner_problem, step_at_points):
+    """At the paper's defaults every tunable parameter, the default set's and the rest, moves the
+    loss (none is dead in the tuner)."""
     _, ad, _, _ = step_at_points["paper"]
     from tune import config as C
+    from twmm_jax.control import params as P
 
-    assert tuner_problem.names == tuple(C.DEFAULT_PARAMS)  # the tuner's default set
+    assert tuner_problem.names == P.TUNABLE and set(C.DEFAULT_PARAMS) <= set(P.TUNABLE)
     assert np.all(np.abs(ad) > 0)
 
 

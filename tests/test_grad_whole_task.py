@@ -21,7 +21,6 @@ def check(out_path: str) -> None:
     import numpy as np
 
     from conftest import tuner_config  # also the suite's precision (float64) and cache set-up
-    from tune import config as C
     from tune import problem as PR
     from twmm_jax import batch as B
     from twmm_jax import grad as G
@@ -31,7 +30,7 @@ def check(out_path: str) -> None:
     from twmm_jax.control import params as P
 
     robot = rb.load()
-    cfg = tuner_config(params=list(C.DEFAULT_PARAMS), horizon=0.0, starts=1)
+    cfg = tuner_config(params=list(P.TUNABLE), horizon=0.0, starts=1)
     problem = PR.build(cfg, robot, scenarios=S.build(S.SetSpec(names=("paper",)), float(robot.geometry.gravity)))
     z0 = jnp.asarray(problem.z0)
     n = problem.n_steps

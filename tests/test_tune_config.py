@@ -21,7 +21,8 @@ def test_defaults_resolve_for_cpu_and_gpu():
     # a CPU runs the black box on the C engine, a GPU the gradient on MJX, over the whole task
     assert C.defaults(False)["tune"]["method"] == "cmaes" and C.defaults(True)["tune"]["method"] == "gradient"
     assert C.defaults(True)["tune"]["horizon"] == 0.0
-    assert {"follow_d", "follow_m", "load_bandwidth"} <= set(C.DEFAULT_PARAMS) and "q0_weight" not in C.DEFAULT_PARAMS
+    assert {"follow_d", "follow_m", "load_bandwidth", "v_a", "alpha"} <= set(C.DEFAULT_PARAMS) <= set(P.TUNABLE)
+    assert "q0_weight" not in P.TUNABLE
 
 
 def test_file_then_flags_override(tmp_path):
@@ -43,14 +44,17 @@ def test_file_then_flags_override(tmp_path):
     (["--method", "annealing"], "unknown method 'annealing'"),
     (["--learning-rate", "0"], "tune.learning_rate must be a positive number"),
     (["--learning-rate", "-0.1"], "tune.learning_rate must be a positive number"),
-    (["--bounds.wheel_kp", "5000,100"], "bounds.wheel_kp = [5000, 100] is empty or inverted"),
-    (["--bounds.wheel_kp", "1000,5000"], "does not hold the start value 900"),
+    (["--bounds.imp_k", "500,20"], "bounds.imp_k = [500, 20] is empty or inverted"),
+    (["--bounds.imp_k", "200,500"], "does not hold the start value 100"),
+    (["--params", "imp_k,v_a", "--bounds.wheel_kp", "100,5000"], "bounds.wheel_kp is set but wheel_kp is not tuned"),
     (["--iterations", "0"], "tune.iterations must be a positive integer"),
     (["--scenarios.names", "paper,moon"], "unknown scenario 'moon' in scenarios.names"),
     (["--engine", "warp"], "unknown engine 'warp'"),
     (["--gradient-mode", "sideways"], "unknown gradient_mode 'sideways'"),
     (["--controller.manipulability", "root"], "unknown manipulability reading 'root'"),
     (["--truncate-every", "-1"], "tune.truncate_every must be a non-negative integer"),
+    (["--popsize", "-2"], "tune.popsize must be a non-negative integer"),
+    (["--method", "cmaes", "--popsize", "1"], "tune.popsize must be at least 2 for cmaes"),
 ])
 def test_bad_flag_is_a_one_line_error_before_compiling(tmp_path, capsys, argv, message):
     assert O.main([*argv, "--out", str(tmp_path / "run")]) == 2
@@ -93,3 +97,14 @@ def test_transform_round_trip_and_bounds():
 def test_resume_without_a_run_is_an_error(tmp_path, capsys):
     assert O.main(["--resume", str(tmp_path)]) == 2
     assert "not a tuning run to resume" in capsys.readouterr().err
+
+
+def test_popsize_sets_the_black_box_population_and_the_budget_its_iterations():
+    from tune import methods as M
+
+    t = C.resolve(C.defaults(False))["tune"]
+    assert t["popsize"] == 0 and M.population_size("cmaes", t, 9) == 4 + int(3 * np.log(9))  # CMA-ES's default
+    t = {**t, "popsize": 24, "budget": 720}
+    assert M.population_size("cmaes", t, 9) == M.population_size("random", t, 16) == 24
+    assert M.iterations_for("cmaes", t, 9, 3) == 10  # 720 rollouts / (24 candidates x 3 scenarios)
+    assert M.population_size("gradient", t, 9) == t["starts"]  # the gradient's population is its starts

@@ -18,6 +18,7 @@ compilation (every mistake a one-line ValueError naming the key or value).
     precision = "float32"
     checkpoint_every = 1
     budget = 0                   # cmaes / random: rollouts; 0: the gradient run's (iterations x starts x scenarios)
+    popsize = 0                  # cmaes / random: candidates per iteration; 0: CMA-ES's default 4 + 3 ln d
     engine = "auto"              # forward rollouts (cmaes, random, evaluation): mjx | c | auto (c on a CPU)
     gradient_mode = "reverse"    # reverse | forward (the gradient always runs on MJX)
     truncate_every = 0           # stop gradients through the state every N trace rows (0: never)
@@ -56,7 +57,7 @@ from twmm_jax.control import params as P
 METHODS = ("gradient", "cmaes", "random")
 OPTIMIZERS = ("adam", "adamw", "adabelief", "lion", "rmsprop", "sgd", "nadam", "lamb")
 SCHEDULES = ("constant", "cosine")
-DEFAULT_PARAMS = P.DEFAULT_TUNED  # every gain that shapes the burden or the balance (params.py says why)
+DEFAULT_PARAMS = P.DEFAULT_TUNED  # the gains that shape the burden, v_a and alpha (params.py says why)
 
 
 def _default_bounds(name: str) -> tuple[float, float]:
@@ -76,7 +77,7 @@ DEFAULT_BOUNDS = {n: _default_bounds(n) for n in P.FIELDS}
 TUNE_DEFAULTS: dict[str, Any] = {
     "method": "gradient", "params": list(DEFAULT_PARAMS), "base": "paper", "optimizer": "adam",
     "learning_rate": 0.05, "schedule": "cosine", "clip_norm": 1.0, "iterations": 40, "starts": 8,
-    "start_spread": 0.3, "seed": 0, "horizon": 0.0, "figure_horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0,
+    "start_spread": 0.3, "seed": 0, "horizon": 0.0, "figure_horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0, "popsize": 0,
     "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
     "deterministic": False,
 }
@@ -153,9 +154,11 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
             raise ValueError(f"tune.{key} must be a positive integer, got {t[key]!r}")
     if not isinstance(t["deterministic"], bool):
         raise ValueError(f"tune.deterministic must be true or false, got {t['deterministic']!r}")
-    for key in ("seed", "budget", "truncate_every"):
+    for key in ("seed", "budget", "popsize", "truncate_every"):
         if not isinstance(t[key], int) or t[key] < 0:
             raise ValueError(f"tune.{key} must be a non-negative integer, got {t[key]!r}")
+    if t["popsize"] == 1 and t["method"] == "cmaes":
+        raise ValueError("tune.popsize must be at least 2 for cmaes (it ranks candidates), got 1")
     names = t["params"]
     if isinstance(names, str):
         names = [n for n in names.split(",") if n]
@@ -170,6 +173,8 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     for n in cfg["bounds"]:
         if n not in P.FIELDS:
             raise ValueError(f"unknown parameter {n!r} in [bounds]; known: {', '.join(P.FIELDS)}")
+        if n not in names:
+            raise ValueError(f"bounds.{n} is set but {n} is not tuned; add it to tune.params or drop the bound")
     bounds = {}
     base = P.BASES[t["base"]]
     for n in names:

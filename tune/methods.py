@@ -27,8 +27,11 @@ def make_optimizer(t: dict[str, Any]) -> optax.GradientTransformation:
 
 
 def population_size(method: str, t: dict[str, Any], d: int) -> int:
-    """Candidates per iteration: the starts (gradient), or CMA-ES's default 4 + 3 ln d."""
-    return t["starts"] if method == "gradient" else 4 + int(3 * math.log(d))
+    """Candidates per iteration: the starts (gradient), or `popsize` (cmaes, random; 0: CMA-ES's
+    default 4 + 3 ln d)."""
+    if method == "gradient":
+        return t["starts"]
+    return t["popsize"] or 4 + int(3 * math.log(d))
 
 
 def iterations_for(method: str, t: dict[str, Any], d: int, n_scenarios: int) -> int:

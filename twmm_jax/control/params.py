@@ -45,14 +45,18 @@ TABLE_IV = Params()  # the paper's Table IV, as printed
 # reaches the hard-to-move configuration and settles (about 40 s after the stop).
 PAPER = TABLE_IV._replace(config_kp=1.0e4, config_kv=60.0)
 
-# Every gain that shapes the human's burden or the robot's balance, the tuner's and the sweeps'
-# default set: Table IV's gains, v_a and alpha (the paper's open problem) and the three gains this
-# model adds where the paper is silent (the following law, whose damping sets the walking force,
-# and the load filter). Left out: q0_weight, not a gain but the weight that keeps the passive
-# pendulum joint out of the arm's redundancy resolution (eq. 8); any value >= 1e4 is effectively
-# infinite.
-DEFAULT_TUNED = ("posture_kp", "posture_kv", "wheel_kp", "wheel_kv", "config_kp", "config_kv", "g_dob", "g_rob",
-                 "imp_m", "imp_d", "imp_k", "v_a", "alpha", "follow_m", "follow_d", "load_bandwidth")
+# Every tunable gain: Table IV's gains, v_a and alpha (the paper's open problem) and the three gains
+# this model adds where the paper is silent (the following law and the load filter). The sweeps'
+# default space; each has a gradient checked against central differences (tests/test_grad.py).
+# Left out: q0_weight, not a gain but the weight that keeps the passive pendulum joint out of the
+# arm's redundancy resolution (eq. 8); any value >= 1e4 is effectively infinite.
+TUNABLE = ("posture_kp", "posture_kv", "wheel_kp", "wheel_kv", "config_kp", "config_kv", "g_dob", "g_rob",
+           "imp_m", "imp_d", "imp_k", "v_a", "alpha", "follow_m", "follow_d", "load_bandwidth")
+# The tuner's default set: every tunable gain. `python -m tune.sensitivity` (each gain /3 and x3 on
+# the default run's training set) shows posture_kp/kv, g_dob, g_rob and imp_m moving the loss by
+# under 4 % and the wheel gains setting the balance, but the default runs that left them out did
+# worse on the held-out set (README, "Which parameters are tuned"), so the default keeps them all.
+DEFAULT_TUNED = TUNABLE
 
 # The named starting points: the untuned fields of a tuning run or a sweep, by name.
 BASES = {"paper": PAPER, "table-iv": TABLE_IV}
@@ -138,4 +142,4 @@ def batch_size(params: Params) -> int:
     return int(values.pop())
 
 
-__all__ = ["BASES", "DEFAULT_TUNED", "Params", "PAPER", "TABLE_IV", "BOUNDS", "FIELDS", "validate", "from_dict", "as_arrays", "stack", "batch_size"]
+__all__ = ["BASES", "DEFAULT_TUNED", "TUNABLE", "Params", "PAPER", "TABLE_IV", "BOUNDS", "FIELDS", "validate", "from_dict", "as_arrays", "stack", "batch_size"]
