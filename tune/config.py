@@ -57,7 +57,7 @@ from twmm_jax.control import params as P
 METHODS = ("gradient", "cmaes", "random")
 OPTIMIZERS = ("adam", "adamw", "adabelief", "lion", "rmsprop", "sgd", "nadam", "lamb")
 SCHEDULES = ("constant", "cosine")
-DEFAULT_PARAMS = P.DEFAULT_TUNED  # the gains that shape the burden, v_a and alpha (params.py says why)
+DEFAULT_PARAMS = P.DEFAULT_TUNED  # every tunable gain (params.py says why)
 
 
 def _default_bounds(name: str) -> tuple[float, float]:
