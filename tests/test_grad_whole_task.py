@@ -57,8 +57,8 @@ def check(out_path: str) -> None:
 
 @pytest.mark.slow
 def test_tuner_gradient_over_the_whole_paper_scenario_points_downhill(tmp_path):
-    """One candidate, the paper's scenario, the tuner's default method (reverse mode, its default
-    parameters, its coordinates) over the whole task: finite, and a small step against it lowers
+    """One candidate, the paper's scenario, the tuner's default method (reverse mode, every tunable
+    parameter: the default set, in its coordinates) over the whole task: finite, and a small step against it lowers
     the loss of a plain forward rollout (C engine, float64)."""
     out = tmp_path / "gradient.json"
     r = subprocess.run([sys.executable, __file__, str(out)], capture_output=True, text=True, timeout=3600,

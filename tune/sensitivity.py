@@ -12,7 +12,8 @@ import argparse
 import sys
 import time
 
-COLUMNS = ("loss", "force_rms", "force_peak", "balance_rms", "pitch_rate_rms", "v_ratio", "fell")
+# what the tuner records (tune.problem.METRICS), beside the loss, per row
+COLUMNS = ("force_rms", "force_peak", "balance_rms", "pitch_rate_rms", "v_ratio", "fell")
 
 
 def one_at_a_time(names, base, low, high, factor: float):
@@ -43,6 +44,7 @@ def table(factor: float = 3.0, names=None, gpu: bool | None = None):
     from tune import config as C
     from tune import problem as PR
     from tune import transform as T
+    from twmm_jax import precision
     from twmm_jax import robot as rb
     from twmm_jax.control import params as P
 
@@ -54,8 +56,6 @@ def table(factor: float = 3.0, names=None, gpu: bool | None = None):
             raise ValueError(f"unknown parameter {n!r} in --params; tunable: {', '.join(P.TUNABLE)}")
     gpu = jax.default_backend() == "gpu" if gpu is None else gpu
     cfg = C.resolve(C.merge(C.defaults(gpu), {"tune": {"params": names, "engine": "mjx" if gpu else "c"}}))
-    from twmm_jax import precision
-
     precision.set_precision(cfg["tune"]["precision"])
     problem = PR.build(cfg, rb.load())
     labels, thetas = one_at_a_time(names, problem.base, problem.low, problem.high, factor)
@@ -64,7 +64,7 @@ def table(factor: float = 3.0, names=None, gpu: bool | None = None):
     rec = PR.record(ev)
     df = pd.DataFrame(labels, columns=["param", "factor", "value"])
     df["loss"] = np.asarray(ev.loss)
-    for c in COLUMNS[1:]:
+    for c in COLUMNS:
         df[c] = np.asarray(rec[c])
     return df, cfg
 
