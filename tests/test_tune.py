@@ -79,6 +79,21 @@ def test_black_box_baselines_spend_the_gradient_runs_rollout_budget(random_run, 
     assert RE.load_best(out)["method"] == method
 
 
+def test_upright_change_compares_only_the_scenarios_neither_set_fell_in():
+    """Hand-made metrics (2 sets x 4 scenarios, the last outside the group): the paper's gains
+    (set 0) fall in scenario 1, whose 0 N would flatter them; the comparison keeps 0 and 2."""
+    from types import SimpleNamespace
+
+    m = SimpleNamespace(force_rms=np.array([[10.0, 1.0, 20.0, 99.0], [6.0, 8.0, 12.0, 0.0]]),
+                        fell=np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]))
+    cols = np.array([True, True, True, False])
+    got = EV._upright_change(m, 1, 0, cols)
+    assert got["upright"] == 2 and got["burden_vs_paper_upright"] == pytest.approx((6 + 12) / (10 + 20) - 1)
+    assert EV._upright_change(m, 0, 0, cols)["burden_vs_paper_upright"] == 0.0
+    none = EV._upright_change(m, 1, 0, np.array([False, True, False, False]))
+    assert none["upright"] == 0 and np.isnan(none["burden_vs_paper_upright"])
+
+
 def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
     out, _ = random_run
     assert EV.main([str(out), "--horizon", "0.3"]) == 0
@@ -88,6 +103,8 @@ def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
     assert (df[df.group == "held_out"].scenarios == len(held["names"]) + 1).all()  # the names and one drawn partner
     assert (df[df.group == "partners"].scenarios == 8).all()
     assert df[df.params == "paper"].burden_vs_paper.abs().max() == pytest.approx(0.0)
+    paper_rows = df[df.params == "paper"]
+    assert (paper_rows.upright == paper_rows.scenarios - paper_rows.falls).all()
     engines = pd.read_csv(out / "engines.csv")
     assert set(engines.engine) == {"mjx", "c"} and set(engines.params) == {"table_iv", "paper", "tuned"}
     for name in ("table_iv", "paper", "tuned"):  # float64, the same closed loop: the engines agree

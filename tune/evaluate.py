@@ -8,7 +8,8 @@ and a controller that never reconfigures (K_p^phi = 0), on four groups of scenar
   twice Tsuji's impedance, objects from 0.5 to 2.5 kg, a creep and a brisk carry).
 
 Per parameter set and group: the human's burden (RMS |F_hum| averaged over the group, its change
-against the paper's gains, and the peak), stability (balance deviation, fall margin, falls), the
+against the paper's gains over the whole group and over the scenarios in which neither set fell
+(`upright`: a fall ends the human's force, so a fallen rollout looks light), and the peak), stability (balance deviation, fall margin, falls), the
 configuration reached (V at the end over V while moving, settling time) and the loss, run on the
 run's engine over each scenario's whole length (whatever horizon the run trained on). Then the
 paper's scenario again on both engines (MJX and MuJoCo's C engine) side by side: a tuned
@@ -57,6 +58,19 @@ def _row(group: str, name: str, engine: str, m, loss, cols) -> dict[str, Any]:
         "falls": int(np.sum(pick(m.fell) > 0.5)), "v_ratio": float(np.mean(pick(m.v_ratio))),
         "settle_time": float(np.max(pick(m.settle_time))), "loss": float(np.mean(pick(loss))),
     }
+
+
+def _upright_change(m, i: int, paper: int, cols) -> dict[str, Any]:
+    """The change in mean RMS force against the paper's gains over the group's scenarios in which
+    neither fell: a fall ends the human's force (the trace holds 0 N from then on), so a set that
+    falls looks lighter than it is; `upright` counts the scenarios compared."""
+    import numpy as np
+
+    fell = np.asarray(m.fell) > 0.5
+    both = np.asarray(cols) & ~fell[i] & ~fell[paper]
+    f = np.asarray(m.force_rms)
+    change = float(np.mean(f[i, both]) / np.mean(f[paper, both]) - 1.0) if both.any() else float("nan")
+    return {"upright": int(both.sum()), "burden_vs_paper_upright": change}
 
 
 def _run(robot, cfg, batch, sset, engine: str, seconds: float, traces: bool = False):
@@ -148,8 +162,11 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
                 from twmm_jax import plots
 
                 plots.animate(tuned, robot, out / "tuned.gif", title="paper scenario, tuned gains")
-        rows += [_row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], groups_of == grp)
-                 for grp in bucket for i, name in enumerate(cands)]
+        paper = list(cands).index("paper")
+        for grp in bucket:
+            for i, name in enumerate(cands):
+                row = _row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], groups_of == grp)
+                rows.append({**row, **_upright_change(ev.metrics, i, paper, groups_of == grp)})
     df = pd.DataFrame(rows)
     df["group"] = pd.Categorical(df["group"], GROUPS, ordered=True)
     df = df.sort_values(["group"], kind="stable").reset_index(drop=True)
@@ -197,12 +214,12 @@ def _buckets(sets) -> list[tuple[str, ...]]:
 
 
 def format_table(df) -> str:
-    head = (f"{'group':<9}{'params':<19}{'n':>3}{'RMS|F| N':>9}{'vs paper':>9}{'peak N':>8}{'balance':>8}"
+    head = (f"{'group':<9}{'params':<19}{'n':>3}{'RMS|F| N':>9}{'vs paper':>9}{'upright':>9}{'peak N':>8}{'balance':>8}"
             f"{'margin':>7}{'falls':>6}{'V end/mv':>9}{'settle s':>9}{'loss':>8}")
     lines = [head]
     for r in df.itertuples():
         lines.append(f"{r.group:<9}{r.params:<19}{r.scenarios:>3}{r.force_rms:>9.3f}{r.burden_vs_paper:>+9.0%}"
-                     f"{r.force_peak:>8.1f}{r.balance_rms:>8.3f}{r.fall_margin:>7.2f}{r.falls:>6}{r.v_ratio:>9.3f}"
+                     f"{r.burden_vs_paper_upright:>+9.0%}{r.force_peak:>8.1f}{r.balance_rms:>8.3f}{r.fall_margin:>7.2f}{r.falls:>6}{r.v_ratio:>9.3f}"
                      f"{r.settle_time:>9.2f}{r.loss:>8.3f}")
     return "\n".join(lines)
 
