@@ -8,7 +8,9 @@ to the partner rather than fitted to one human. Draws (each independent, from on
 - the human's hold on the object's direction (human.HUMAN_YAW_K, _D): the same log-normal factor;
 - the object's mass: uniform on `mass_range` kg (the paper carries 1 kg), weight m g.
 
-The randomised scenarios reuse the named trajectories in turn. Scenarios of different lengths
+The randomised scenarios reuse the named trajectories in turn (`trajectories = "named"`), or each
+draws its own carry (`"random"`, random_trajectory: a speed from a creep to a brisk carry, a
+heading, half of them a turn of up to 90 degrees on the way, then a hold). Scenarios of different lengths
 are padded to one knot count (knots appended past the end at the last velocity) and run for the
 longest duration: a shorter one simply holds still longer.
 """
@@ -44,6 +46,16 @@ class SetSpec(NamedTuple):
     seed: int = 0
     impedance_sigma: float = 0.3
     mass_range: tuple[float, float] = (0.5, 1.5)  # kg
+    trajectories: str = "named"  # of the randomised ones: "named" (in turn) or "random" (random_trajectory)
+
+
+TRAJECTORIES = ("named", "random")
+# random_trajectory's ranges: the partner range's creep to its carry (scenarios.partner_range)
+SPEED_RANGE = (0.08, 0.45)  # m/s
+HEADING_RANGE = (-0.3, 0.3)  # rad, of the first leg
+TURN_RANGE = (-np.pi / 2, np.pi / 2)  # rad, the second leg's heading less the first's
+CRUISE_RANGE = (1.0, 3.0)  # s per leg at speed
+RANDOM_HOLD = 6.0  # s at rest after the stop (the held-out and partner sets' hold)
 
 
 def check_spec(spec: SetSpec) -> SetSpec:
@@ -60,7 +72,25 @@ def check_spec(spec: SetSpec) -> SetSpec:
     lo, hi = spec.mass_range
     if not (0 < lo <= hi):
         raise ValueError(f"scenarios.mass_range must be 0 < low <= high kg, got {list(spec.mass_range)}")
+    if spec.trajectories not in TRAJECTORIES:
+        raise ValueError(f"scenarios.trajectories must be one of {', '.join(TRAJECTORIES)}, got {spec.trajectories!r}")
     return spec
+
+
+def random_trajectory(rng: np.random.Generator) -> human.Scenario:
+    """A carry drawn over the range a user meets (Tsuji's human, the paper's object): 1 s at rest,
+    a 1 s ramp to a speed in SPEED_RANGE on a heading in HEADING_RANGE, a cruise in CRUISE_RANGE;
+    with probability 1/2 a 1 s turn by an angle in TURN_RANGE and a second cruise; a 1 s ramp
+    down and a RANDOM_HOLD s hold."""
+    speed = rng.uniform(*SPEED_RANGE)
+    heading = rng.uniform(*HEADING_RANGE)
+    turn = rng.uniform(*TURN_RANGE) if rng.uniform() < 0.5 else 0.0
+    leg = lambda h: speed * np.array([np.cos(h), np.sin(h)])  # noqa: E731
+    pieces = [(1.0, (0.0, 0.0)), (1.0, leg(heading)), (rng.uniform(*CRUISE_RANGE), leg(heading))]
+    if turn:
+        pieces += [(1.0, leg(heading + turn)), (rng.uniform(*CRUISE_RANGE), leg(heading + turn))]
+    pieces += [(1.0, (0.0, 0.0)), (RANDOM_HOLD, (0.0, 0.0))]
+    return human.make_scenario(*human.segments(*pieces))
 
 
 def randomised(base: human.Scenario, rng: np.random.Generator, spec: SetSpec, gravity: float) -> human.Scenario:
@@ -102,7 +132,8 @@ def stack(items: Sequence[human.Scenario], labels: Sequence[str],
 
 
 def build(spec: SetSpec, gravity: float) -> ScenarioSet:
-    """The named scenarios, then spec.n_random randomised ones (trajectories taken in turn).
+    """The named scenarios, then spec.n_random randomised ones (trajectories taken in turn, or
+    drawn: spec.trajectories).
 
     gravity: the model's, m/s^2 (robot.geometry.gravity), for the objects' weights.
     """
@@ -111,8 +142,9 @@ def build(spec: SetSpec, gravity: float) -> ScenarioSet:
     items = [human.scenario(n) for n in spec.names]
     labels = list(spec.names)
     for i in range(spec.n_random):
-        name = spec.names[i % len(spec.names)]
-        items.append(randomised(human.scenario(name), rng, spec, gravity))
+        name = spec.names[i % len(spec.names)] if spec.trajectories == "named" else "random"
+        base = human.scenario(name) if name != "random" else random_trajectory(rng)
+        items.append(randomised(base, rng, spec, gravity))
         labels.append(f"{name}~{i}")
     return stack(items, labels)
 
@@ -143,4 +175,4 @@ def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
                    impedance_sigma=0.4, mass_range=(0.5, 1.5))
 
 
-__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "partner_range", "pad_knots", "randomised", "stack"]
+__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "partner_range", "pad_knots", "random_trajectory", "randomised", "stack"]

@@ -1,0 +1,73 @@
+"""scenarios.py: named and randomised sets, drawn trajectories inside their ranges, one-line errors."""
+import numpy as np
+import pytest
+
+from twmm_jax import human
+from twmm_jax import scenarios as S
+
+G = 9.81
+
+
+def _speeds(sc):
+    return np.linalg.norm(np.asarray(sc.v_knots), axis=1)
+
+
+def test_randomised_partners_reuse_the_named_trajectories_in_turn():
+    spec = S.SetSpec(names=("paper", "slow"), n_random=3, seed=4, mass_range=(0.5, 2.5))
+    st = S.build(spec, G)
+    assert st.labels == ("paper", "slow", "paper~0", "slow~1", "paper~2")
+    knots = np.asarray(st.scenarios.v_knots)
+    np.testing.assert_array_equal(knots[2], knots[0])  # the same trajectory, another partner
+    assert not np.allclose(np.asarray(st.scenarios.human_k[2]), np.asarray(st.scenarios.human_k[0]))
+    mass = np.asarray(st.scenarios.object_weight[2:]) / G
+    assert np.all((mass >= 0.5) & (mass <= 2.5))
+    again = S.build(spec, G)  # one seed, one set
+    np.testing.assert_array_equal(np.asarray(again.scenarios.human_k), np.asarray(st.scenarios.human_k))
+
+
+def test_drawn_trajectories_stay_inside_their_ranges_and_end_at_rest():
+    rng = np.random.default_rng(0)
+    turns = 0
+    for _ in range(200):
+        sc = S.random_trajectory(rng)
+        v = np.asarray(sc.v_knots)
+        speed = _speeds(sc)
+        moving = speed > 0
+        assert np.all(speed[:2] == 0) and np.all(speed[-2:] == 0)  # at rest first, then stopped and held
+        assert np.ptp(speed[moving]) < 1e-12  # one speed throughout
+        assert S.SPEED_RANGE[0] <= speed[moving][0] <= S.SPEED_RANGE[1]
+        headings = np.arctan2(v[moving, 1], v[moving, 0])
+        assert S.HEADING_RANGE[0] <= headings[0] <= S.HEADING_RANGE[1]
+        turn = headings[-1] - headings[0]
+        assert S.TURN_RANGE[0] <= turn <= S.TURN_RANGE[1]
+        turns += abs(turn) > 0
+        t = np.asarray(sc.t_knots)
+        assert t[-1] - t[-2] == pytest.approx(S.RANDOM_HOLD)
+    assert 60 < turns < 140  # about half of them turn
+
+
+def test_a_random_trajectory_set_draws_a_trajectory_per_partner():
+    spec = S.SetSpec(names=("paper",), n_random=4, seed=1, trajectories="random")
+    st = S.build(spec, G)
+    assert st.labels == ("paper", "random~0", "random~1", "random~2", "random~3")
+    first_legs = {round(float(_speeds(human.scenario("paper"))[2]), 6)}
+    for i in range(1, 5):
+        sc = human.Scenario(*[a[i] for a in st.scenarios])
+        first_legs.add(round(float(_speeds(sc)[2]), 6))
+    assert len(first_legs) == 5  # every partner carries at its own speed
+    # the named part and the held-out set are untouched by the option
+    paper = np.asarray(human.scenario("paper").v_knots)
+    named = np.asarray(st.scenarios.v_knots[0])
+    np.testing.assert_array_equal(named[:len(paper)], paper)
+    assert np.all(named[len(paper):] == 0)  # padded at rest past its end
+    assert S.held_out().trajectories == "named"
+
+
+@pytest.mark.parametrize("spec, match", [
+    (S.SetSpec(trajectories="spline"), "scenarios.trajectories must be one of named, random, got 'spline'"),
+    (S.SetSpec(names=("moon",)), "unknown scenario 'moon'"),
+    (S.SetSpec(n_random=-1), "n_random must be a non-negative integer"),
+])
+def test_bad_specs_are_one_line_errors(spec, match):
+    with pytest.raises(ValueError, match=match):
+        S.build(spec, G)
