@@ -40,6 +40,6 @@ case "$1" in
     run 200 python3 -m benchmarks.throughput --batches "" --grad-batches 256 --horizon 1 --out "$OUT/grad.json" ;;
   tune)
     # straight under $OUT: its checkpoint and history (written every iteration) come back if cut off
-    run "${TUNE_LIMIT:-480}" python3 -m tune.optimize --out "$OUT/tune_gpu" --iterations 2 --no-evaluate --no-progress ;;
+    run "${TUNE_LIMIT:-580}" python3 -m tune.optimize --out "$OUT/tune_gpu" --no-evaluate --no-progress ;;
   *) echo "unknown stage $1" >&2; exit 2 ;;
 esac

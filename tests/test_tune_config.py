@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from tune import config as C
+from tune import methods as M
 from tune import optimize as O
 from tune import transform as T
 from twmm_jax.control import params as P
@@ -18,9 +19,13 @@ def test_defaults_resolve_for_cpu_and_gpu():
         for n in C.DEFAULT_PARAMS:  # every start lies strictly inside its bounds
             lo, hi = cfg["bounds"][n]
             assert lo < getattr(P.PAPER, n) < hi
-    # a CPU runs the black box on the C engine, a GPU the gradient on MJX, over the whole task
-    assert C.defaults(False)["tune"]["method"] == "cmaes" and C.defaults(True)["tune"]["method"] == "gradient"
-    assert C.defaults(True)["tune"]["horizon"] == 0.0
+    # both run CMA-ES: a CPU on the C engine over 20 s, a GPU on MJX (auto) over the whole task with a
+    # population of 256 (16 scenarios: 6 generations)
+    cpu, gpu = C.defaults(False)["tune"], C.defaults(True)["tune"]
+    assert cpu["method"] == gpu["method"] == "cmaes" and cpu["horizon"] == 20.0 and gpu["horizon"] == 0.0
+    gpu_cfg = C.resolve(C.defaults(True))
+    n_sc = len(gpu_cfg["scenarios"]["names"]) + gpu_cfg["scenarios"]["n_random"]
+    assert M.iterations_for("cmaes", gpu, len(C.DEFAULT_PARAMS), n_sc) == 6 and gpu["popsize"] == 256
     assert {"follow_d", "follow_m", "load_bandwidth", "v_a", "alpha"} <= set(C.DEFAULT_PARAMS) <= set(P.TUNABLE)
     assert "q0_weight" not in P.TUNABLE
 

@@ -91,8 +91,12 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 20.0, "precision": "float64", "budget": 324, "start_spread": 0.5},
             "scenarios": {"names": ["paper"], "n_random": 2, **PARTNERS},
             "evaluate": {"n_random": 2}}
-# A GPU takes the full size: the gradient over the paper's whole scenario and 15 partners, 8 starts.
-GPU_SIZE = {"tune": {"iterations": 60, "starts": 8}, "scenarios": {"names": ["paper"], "n_random": 15, **PARTNERS},
+# A GPU takes the full size: CMA-ES on MJX over the paper's whole scenario and 15 partners, 256
+# candidates a generation (4,096 rollouts in one batch: 66 s a generation on one H200), 6 generations.
+# The gradient over the whole scenario costs ~5 ms a step in sequence whatever the batch (over 4 h
+# for 60 iterations: README, "GPU"); a larger population is nearly free.
+GPU_SIZE = {"tune": {"method": "cmaes", "popsize": 256, "budget": 6 * 256 * 16},
+            "scenarios": {"names": ["paper"], "n_random": 15, **PARTNERS},
             "evaluate": {"n_random": 8}}
 SECTIONS = ("tune", "bounds", "weights", "controller", "scenarios", "evaluate")
 
