@@ -9,8 +9,8 @@ and a controller that never reconfigures (K_p^phi = 0), on four groups of scenar
 
 Per parameter set and group: the human's burden (RMS |F_hum| averaged over the group, its change
 against the paper's gains over the whole group and over the scenarios in which neither set fell
-(`upright`: a fall ends the human's force, so a fallen rollout looks light), and the peak), stability (balance deviation, fall margin, falls), the
-configuration reached (V at the end over V while moving, settling time) and the loss, run on the
+(`upright`: a fall ends the human's force, so a fallen rollout looks light), and the peak),
+stability (balance deviation, fall margin, falls), the configuration reached (V at the end over V while moving, settling time) and the loss, run on the
 run's engine over each scenario's whole length (whatever horizon the run trained on). Then the
 paper's scenario again on both engines (MJX and MuJoCo's C engine) side by side: a tuned
 improvement that holds in one engine only is flagged (on a CPU, where MJX is the slow engine, over
@@ -214,13 +214,13 @@ def _buckets(sets) -> list[tuple[str, ...]]:
 
 
 def format_table(df) -> str:
-    head = (f"{'group':<9}{'params':<19}{'n':>3}{'RMS|F| N':>9}{'vs paper':>9}{'upright':>9}{'peak N':>8}{'balance':>8}"
-            f"{'margin':>7}{'falls':>6}{'V end/mv':>9}{'settle s':>9}{'loss':>8}")
+    head = (f"{'group':<9}{'params':<19}{'n':>3}{'RMS|F| N':>9}{'vs paper':>9}{'upright':>9}{'peak N':>8}"
+            f"{'balance':>8}{'margin':>7}{'falls':>6}{'V end/mv':>9}{'settle s':>9}{'loss':>8}")
     lines = [head]
     for r in df.itertuples():
         lines.append(f"{r.group:<9}{r.params:<19}{r.scenarios:>3}{r.force_rms:>9.3f}{r.burden_vs_paper:>+9.0%}"
-                     f"{r.burden_vs_paper_upright:>+9.0%}{r.force_peak:>8.1f}{r.balance_rms:>8.3f}{r.fall_margin:>7.2f}{r.falls:>6}{r.v_ratio:>9.3f}"
-                     f"{r.settle_time:>9.2f}{r.loss:>8.3f}")
+                     f"{r.burden_vs_paper_upright:>+9.0%}{r.force_peak:>8.1f}{r.balance_rms:>8.3f}"
+                     f"{r.fall_margin:>7.2f}{r.falls:>6}{r.v_ratio:>9.3f}{r.settle_time:>9.2f}{r.loss:>8.3f}")
     return "\n".join(lines)
 
 

@@ -116,13 +116,13 @@ def segments(*pieces) -> tuple[np.ndarray, np.ndarray]:
 def _stop_and_go(heading: float = -0.1) -> Scenario:
     u = np.array([np.cos(heading), np.sin(heading)])
     t, v = segments((1.0, 0 * u), (1.0, 0.3 * u), (1.5, 0.3 * u), (1.0, 0 * u), (2.0, 0 * u),
-                     (1.0, 0.3 * u), (1.5, 0.3 * u), (1.0, 0 * u), (6.0, 0 * u))
+                    (1.0, 0.3 * u), (1.5, 0.3 * u), (1.0, 0 * u), (6.0, 0 * u))
     return make_scenario(t, v)
 
 
 def _turn() -> Scenario:
     t, v = segments((1.0, (0, 0)), (1.0, (0.25, 0)), (1.5, (0.25, 0)), (1.5, (0, 0.25)), (1.5, (0, 0.25)),
-                     (1.0, (0, 0)), (3.0, (0, 0)))
+                    (1.0, (0, 0)), (3.0, (0, 0)))
     return make_scenario(t, v)
 
 

@@ -10,9 +10,9 @@ to the partner rather than fitted to one human. Draws (each independent, from on
 
 The randomised scenarios reuse the named trajectories in turn (`trajectories = "named"`), or each
 draws its own carry (`"random"`, random_trajectory: a speed from a creep to a brisk carry, a
-heading, half of them a turn of up to 90 degrees on the way, then a hold). Scenarios of different lengths
-are padded to one knot count (knots appended past the end at the last velocity) and run for the
-longest duration: a shorter one simply holds still longer.
+heading, half of them a turn of up to 90 degrees on the way, then a hold). Scenarios of different
+lengths are padded to one knot count (knots appended past the end at the last velocity) and run
+for the longest duration: a shorter one simply holds still longer.
 """
 from __future__ import annotations
 
@@ -175,4 +175,5 @@ def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
                    impedance_sigma=0.4, mass_range=(0.5, 1.5))
 
 
-__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "partner_range", "pad_knots", "random_trajectory", "randomised", "stack"]
+__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "partner_range", "pad_knots", "random_trajectory",
+           "randomised", "stack"]
