@@ -95,8 +95,10 @@ CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 20.0, "precision": "float64",
 # candidates a generation (4,096 rollouts in one batch: 66 s a generation on one H200), 6 generations.
 # The gradient over the whole scenario costs ~5 ms a step in sequence whatever the batch (over 4 h
 # for 60 iterations: README, "GPU"); a larger population is nearly free.
-GPU_SIZE = {"tune": {"method": "cmaes", "popsize": 256, "budget": 6 * 256 * 16},
-            "scenarios": {"names": ["paper"], "n_random": 15, **PARTNERS},
+GPU_PARTNERS, GPU_POPSIZE, GPU_GENERATIONS = 15, 256, 6
+GPU_SIZE = {"tune": {"method": "cmaes", "popsize": GPU_POPSIZE,
+                     "budget": GPU_GENERATIONS * GPU_POPSIZE * (1 + GPU_PARTNERS)},  # rollouts: the paper's + partners
+            "scenarios": {"names": ["paper"], "n_random": GPU_PARTNERS, **PARTNERS},
             "evaluate": {"n_random": 8}}
 SECTIONS = ("tune", "bounds", "weights", "controller", "scenarios", "evaluate")
 
