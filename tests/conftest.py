@@ -6,7 +6,9 @@ compiled programs that many tests share, built once per session and called the s
 - `c_rollout`, `mjx_rollout`: one rollout of SHORT_STEPS on each engine (a single robot);
 - `c_evaluate`: batch.Batched over make_evaluate on the C engine (every batch test and FD check);
 - `tuner_step`: the tuner's own optimiser step (tune.methods.step_fn) vmapped over GRAD_BATCH
-  starts, the suite's one reverse-mode gradient compilation.
+  starts on a set of two short scenarios, the suite's one reverse-mode gradient compilation at this
+  size (any stacked set of two is an argument of the same program); `forward_gradient` the same
+  gradient in forward mode over four parameters.
 
 Tests marked `slow` (the whole paper scenario on MJX, gradients over the whole task, the CLIs'
 kill-and-resume runs) form the second tier: `python -m pytest -q -m slow`.
@@ -95,30 +97,55 @@ def c_evaluate(robot):
     return B.Batched(B.make_evaluate(robot, SHORT_STEPS, engine="c"))
 
 
-@pytest.fixture(scope="session")
-def tuner_problem(robot, scenario):
-    """The tuner's Problem on the short task (its set: the short scenario alone)."""
-    from tune import problem as PR
+def tuner_set():
+    """The tuner's set for the short task: the short scenario and the same with a 1.5 x damper of a
+    human (two scenarios: the mean over a set, not one rollout, is what the tuner differentiates)."""
     from twmm_jax import scenarios as S
 
-    return PR.build(tuner_config(), robot, scenarios=S.stack([scenario], ["short"]))
+    sc = short_scenario()
+    return S.stack([sc, sc._replace(human_d=sc.human_d * 1.5)], ["short", "damped"])
+
+
+@pytest.fixture(scope="session")
+def tuner_problem(robot):
+    """The tuner's Problem on the short task (its set: tuner_set)."""
+    from tune import problem as PR
+
+    return PR.build(tuner_config(), robot, scenarios=tuner_set())
 
 
 @pytest.fixture(scope="session")
 def tuner_step(tuner_problem):
-    """The tuner's own step, vmapped over GRAD_BATCH starts, with plain SGD at rate 1 and no
-    clipping: z_new = z - dL/dz, so the update is the gradient itself."""
+    """The tuner's own step (reverse mode, its default), vmapped over GRAD_BATCH starts, with plain
+    SGD at rate 1 and no clipping: z_new = z - dL/dz, so the update is the gradient itself. Called
+    as run(z) on the problem's set, or run(z, scenarios) on another stacked set of two: the same
+    program, the suite's one reverse-mode compilation at this size."""
     import jax
 
     from tune import methods as M
 
-    cfg = tuner_config()
-    opt = M.make_optimizer(cfg["tune"])
-    step = jax.jit(jax.vmap(M.step_fn(tuner_problem, opt)))
+    opt = M.make_optimizer(tuner_config()["tune"])
+    step = jax.jit(jax.vmap(M.step_fn(tuner_problem, opt), in_axes=(0, 0, None)))
 
-    def run(z):
+    def run(z, scenarios=None):
         if z.shape[0] != GRAD_BATCH:
             raise ValueError(f"tuner_step takes {GRAD_BATCH} starts, got {z.shape[0]}")
-        return step(z, jax.vmap(opt.init)(z))
+        return step(z, jax.vmap(opt.init)(z), tuner_problem.scenarios.scenarios if scenarios is None else scenarios)
 
     return run
+
+
+FORWARD_NAMES = ("wheel_kp", "v_a", "imp_d", "follow_m")  # forward mode costs a rollout per parameter
+
+
+@pytest.fixture(scope="session")
+def forward_gradient(robot):
+    """The tuner's gradient in forward mode (gradient_mode = "forward") over FORWARD_NAMES on the
+    same set, one start: run(z) -> grad.Gradient."""
+    import jax
+
+    from tune import problem as PR
+
+    problem = PR.build(tuner_config(params=list(FORWARD_NAMES), gradient_mode="forward"), robot, scenarios=tuner_set())
+    gradient = jax.jit(problem.gradient)
+    return lambda z: gradient(z, problem.scenarios.scenarios)

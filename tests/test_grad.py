@@ -1,8 +1,9 @@
 """grad.py, as the tuner runs it: the tuner's own optimiser step (tune.methods.step_fn: twmm_jax.grad
-composed with tune.transform's coordinates) against central differences of the loss (float64) at
-three parameter points, for every tunable parameter; a scenario whose gradient is not finite is left
-out of its set's mean; forward mode equals reverse mode; bad input. (Over the paper's whole
-scenario: test_grad_whole_task.py.)"""
+composed with tune.transform's coordinates) against central differences of the set's loss (float64)
+at three parameter points, for every tunable parameter; a scenario whose gradient is not finite is
+left out of its set's mean; forward mode equals reverse mode; bad input. Every MJX check is one of
+two compiled programs, the tuner's step (reverse mode) and its gradient in forward mode (conftest). (Over the paper's
+whole scenario: test_grad_whole_task.py.)"""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,7 +14,7 @@ from twmm_jax import grad as G
 from twmm_jax import scenarios as S
 from twmm_jax.control import params as P
 
-from conftest import GRAD_BATCH
+from conftest import FORWARD_NAMES, GRAD_BATCH
 
 REL_TOL = 0.05  # 5% relative ...
 FLOOR = 1e-4  # ... unless |dL/dz| is below FLOOR x the largest (a near-zero sensitivity)
@@ -31,13 +32,23 @@ def _z(problem, params):
     return T.to_z(theta, problem.low, problem.high)
 
 
+def _points_z(problem):
+    """Every point's z, a filler padding the population to the step's GRAD_BATCH."""
+    items = list(POINTS.values()) + [P.PAPER] * (GRAD_BATCH - len(POINTS))
+    return jnp.asarray(np.stack([_z(problem, p) for p in items]))
+
+
+def _updates(z, result):
+    """The gradient each start's step applied (SGD at rate 1, no clipping), and the step's outputs."""
+    new_z, _, loss, aux, gnorm, finite = result
+    return np.asarray(z - new_z), np.asarray(loss), aux, np.asarray(finite)
+
+
 @pytest.fixture(scope="session")
 def step_at_points(tuner_problem, tuner_step):
-    """The tuner's step from every point at once (a filler pads the population)."""
-    items = list(POINTS.values()) + [P.PAPER] * (GRAD_BATCH - len(POINTS))
-    z = jnp.asarray(np.stack([_z(tuner_problem, p) for p in items]))
-    new_z, _, loss, aux, gnorm, finite = tuner_step(z)
-    grads = np.asarray(z - new_z)  # SGD at rate 1, no clipping: the update is the gradient
+    """The tuner's step from every point at once: {point: (z, gradient, finite, loss)}."""
+    z = _points_z(tuner_problem)
+    grads, loss, _, finite = _updates(z, tuner_step(z))
     return {name: (np.asarray(z[i]), grads[i], bool(finite[i]), float(loss[i])) for i, name in enumerate(POINTS)}
 
 
@@ -45,8 +56,9 @@ def _set_loss(problem, c_evaluate, zs):
     """The set's mean loss at each z, on the C engine (float64: MJX's to ~1e-15)."""
     theta = np.asarray(T.to_params(jnp.asarray(zs), jnp.asarray(problem.low), jnp.asarray(problem.high)))
     batch = P.stack([G.with_values(problem.base, problem.names, jnp.asarray(t)) for t in theta])
-    sc = jax.tree.map(lambda a: a[0], problem.scenarios.scenarios)  # the set holds the one short scenario
-    return c_evaluate(batch, sc).loss
+    each = [c_evaluate(batch, jax.tree.map(lambda a, i=i: a[i], problem.scenarios.scenarios)).loss
+            for i in range(problem.scenarios.size)]
+    return np.mean(np.stack([np.asarray(v) for v in each]), axis=0)
 
 
 @pytest.mark.slow
@@ -105,40 +117,26 @@ def test_a_non_finite_scenario_is_left_out_of_the_mean(scenario, mode):
     assert not bool(nothing.finite) and int(nothing.dropped) == 2 and np.all(np.asarray(nothing.grad) == 0)
 
 
-SHARED_NAMES = ("wheel_kp", "v_a", "imp_d", "follow_m")
-SHARED_STEPS = 100
-
-
-@pytest.fixture(scope="session")
-def short_gradients(robot):
-    """Reverse and forward mode over SHARED_STEPS for SHARED_NAMES, jitted once (two-scenario sets)."""
-    loss = G.make_loss(robot, SHARED_STEPS, SHARED_NAMES)
-    return {mode: jax.jit(G.make_gradient(loss, mode)) for mode in G.MODES}
-
-
 @pytest.mark.slow
-def test_a_diverged_rollout_is_dropped_from_the_set(short_gradients, scenario):
-    """The same through MJX: a partner whose impedance is NaN makes its rollout diverge, and the
-    set's gradient is the healthy scenario's."""
-    gradient = short_gradients["reverse"]
+def test_a_diverged_rollout_is_dropped_from_the_set(tuner_problem, tuner_step, scenario):
+    """The same through MJX, in the tuner's own step: a partner whose impedance is NaN makes its
+    rollout diverge, and the set's gradient is the healthy scenario's."""
+    z = _points_z(tuner_problem)
     bad = scenario._replace(human_k=scenario.human_k.at[0].set(jnp.nan))
-    base = P.as_arrays(P.PAPER)
-    theta = G.values_of(base, SHARED_NAMES)
-    both = gradient(theta, base, S.stack([scenario, bad], ["ok", "bad"]).scenarios)
-    alone = gradient(theta, base, S.stack([scenario, scenario], ["ok", "ok2"]).scenarios)
-    assert bool(both.finite) and int(both.dropped) == 1 and int(alone.dropped) == 0
-    np.testing.assert_allclose(np.asarray(both.grad), np.asarray(alone.grad), rtol=1e-9, atol=1e-20)
+    both, _, aux_both, finite_both = _updates(z, tuner_step(z, S.stack([scenario, bad], ["ok", "bad"]).scenarios))
+    alone, _, aux_alone, _ = _updates(z, tuner_step(z, S.stack([scenario, scenario], ["ok", "ok2"]).scenarios))
+    assert np.all(finite_both)
+    assert np.all(np.asarray(aux_both["dropped"]) == 1) and np.all(np.asarray(aux_alone["dropped"]) == 0)
+    np.testing.assert_allclose(both, alone, rtol=1e-9, atol=1e-20)
 
 
 @pytest.mark.slow
-def test_forward_mode_equals_reverse_mode(short_gradients, scenario):
-    base = P.as_arrays(P.PAPER)
-    theta = G.values_of(base, SHARED_NAMES)
-    other = scenario._replace(human_d=scenario.human_d * 1.5)
-    pair = S.stack([scenario, other], ["short", "damped"]).scenarios
-    fwd = short_gradients["forward"](theta, base, pair)
-    rev = short_gradients["reverse"](theta, base, pair)
-    np.testing.assert_allclose(np.asarray(fwd.grad), np.asarray(rev.grad), rtol=MODES_REL_TOL)
-    assert float(fwd.loss) == pytest.approx(float(rev.loss))
-
-
+def test_forward_mode_equals_reverse_mode(tuner_problem, forward_gradient, step_at_points):
+    """The forward-mode gradient over FORWARD_NAMES at the paper's gains equals those entries of the
+    tuner's reverse-mode step (z is per-parameter: the same coordinates in both problems)."""
+    z, rev, _, loss = step_at_points["paper"]
+    index = [tuner_problem.names.index(n) for n in FORWARD_NAMES]
+    fwd = forward_gradient(jnp.asarray(z[index]))
+    assert bool(fwd.finite) and int(fwd.dropped) == 0
+    np.testing.assert_allclose(np.asarray(fwd.grad), rev[index], rtol=MODES_REL_TOL)
+    assert float(fwd.loss) == pytest.approx(loss, rel=1e-12)

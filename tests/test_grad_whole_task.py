@@ -42,7 +42,7 @@ def check(out_path: str) -> None:
 
     forward = jax.jit(jax.vmap(B.make_set_evaluate(robot, n, engine="c"), in_axes=(0, None)))
     forward = forward.lower(candidates(jnp.zeros_like(z0)), problem.scenarios.scenarios).compile()
-    g = jax.jit(problem.gradient)(z0)
+    g = jax.jit(problem.gradient)(z0, problem.scenarios.scenarios)
     grad = np.asarray(g.grad)
     finite = bool(g.finite) and bool(np.all(np.isfinite(grad)))
     losses = []

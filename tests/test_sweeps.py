@@ -196,19 +196,23 @@ def test_mjx_rows_agree_with_the_c_engines(mjx_reference):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
-def test_kill_then_resume_writes_every_row_once(reference, space_file, tmp_path, sig):
+def test_kill_then_resume_writes_every_row_once(reference, space_file, tmp_path):
+    """SIGINT mid-run (the message names --resume), a resumed run SIGKILLed mid-run in turn, and a
+    second resume: every row once, equal to the uninterrupted run (three processes, not four)."""
     out = tmp_path / "killed"
     args = ["run", "--space", str(space_file), "--out", str(out), "--chunk-size", "16", "--precision", "float64",
             "--no-progress"]  # the C engine (auto on this CPU), the reference's chunk
-    proc = _cli(args)
-    _wait_for_parts(out, 1, proc)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
-    written = dataset.done_rows(out)
-    assert 0 < written.size < ROWS, "the kill must land mid-run"
-    if sig == signal.SIGINT:
-        assert proc.returncode == 130 and "--resume" in err
+    written = 0
+    for sig, resume in ((signal.SIGINT, []), (signal.SIGKILL, ["--resume"])):
+        proc = _cli(args + resume)
+        _wait_for_parts(out, len(dataset.parts(out)) + 1, proc)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+        done = dataset.done_rows(out).size
+        assert written < done < ROWS, f"{sig.name} must land mid-run, after a new part"
+        written = done
+        if sig == signal.SIGINT:
+            assert proc.returncode == 130 and "--resume" in err
     again = _cli(args + ["--resume"])
     _, err = again.communicate(timeout=900)
     assert again.returncode == 0, err

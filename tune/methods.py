@@ -43,11 +43,12 @@ def iterations_for(method: str, t: dict[str, Any], d: int, n_scenarios: int) -> 
 
 
 def step_fn(problem: Problem, opt: optax.GradientTransformation):
-    """One optimiser step of one start: the problem's gradient (twmm_jax.grad over the scenario
-    set), then the update; a gradient that no scenario gives finitely skips the update."""
+    """One optimiser step of one start over a stacked scenario set: the problem's gradient
+    (twmm_jax.grad over the set), then the update; a gradient that no scenario gives finitely skips
+    the update. Vmap it over starts with the set unbatched: in_axes=(0, 0, None)."""
 
-    def step(z, opt_state):
-        g = problem.gradient(z)
+    def step(z, opt_state, scenarios):
+        g = problem.gradient(z, scenarios)
         grad = jnp.where(g.finite, g.grad, 0.0)
         updates, new_state = opt.update(grad, opt_state, z)
         new_state = jax.tree.map(lambda a, b: jnp.where(g.finite, a, b), new_state, opt_state)
@@ -64,7 +65,7 @@ class Gradient:
         self.opt = make_optimizer(t)
         self.t = t
         self.sharding = sharding
-        self.step = jax.jit(jax.vmap(step_fn(problem, self.opt)))
+        self.step = jax.jit(jax.vmap(step_fn(problem, self.opt), in_axes=(0, 0, None)))
         self.problem = problem
 
     def init(self, rng: np.random.Generator) -> dict[str, Any]:
@@ -78,7 +79,7 @@ class Gradient:
         z, opt_state = state["z"], state["opt_state"]
         if self.sharding is not None:
             z, opt_state = jax.device_put((z, opt_state), self.sharding)
-        new_z, new_opt, loss, aux, gnorm, finite = jax.device_get(self.step(z, opt_state))
+        new_z, new_opt, loss, aux, gnorm, finite = jax.device_get(self.step(z, opt_state, self.problem.scenarios.scenarios))
         evaluated = np.asarray(jax.device_get(z))
         return {"z": np.asarray(new_z), "opt_state": new_opt}, evaluated, loss, aux, gnorm, finite
 
@@ -91,20 +92,20 @@ class _BlackBox:
         self.t = t
         self.sharding = sharding
         self.lam = population_size(self.name, t, problem.z0.size)
-        self.fwd = jax.jit(jax.vmap(lambda z: _loss_and_aux(problem, z)))
+        self.fwd = jax.jit(jax.vmap(lambda z, sc: _loss_and_aux(problem, z, sc), in_axes=(0, None)))
 
     def evaluate(self, z: np.ndarray):
         zj = jnp.asarray(z, jnp.result_type(float))
         if self.sharding is not None:
             zj = jax.device_put(zj, self.sharding)
-        loss, aux = jax.device_get(self.fwd(zj))
+        loss, aux = jax.device_get(self.fwd(zj, self.problem.scenarios.scenarios))
         finite = np.isfinite(loss)
         return loss, aux, np.full(z.shape[0], np.nan), finite
 
 
-def _loss_and_aux(problem: Problem, z: jax.Array):
+def _loss_and_aux(problem: Problem, z: jax.Array, scenarios):
     """The forward loss over the set and what the history records (the problem's engine)."""
-    ev = problem.evaluate(z)
+    ev = problem.evaluate(z, scenarios)
     return ev.loss, {**PR.record(ev), "dropped": jnp.zeros((), jnp.int32)}
 
 

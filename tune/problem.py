@@ -1,6 +1,9 @@
 """The tuning problem: the loss of a vector z of tuned coordinates over a scenario set, its
 gradient (twmm_jax.grad's, composed with tune.transform's coordinates) and its forward
-evaluation on either engine (twmm_jax.batch's), both recording the same metrics."""
+evaluation on either engine (twmm_jax.batch's), both recording the same metrics.
+
+The scenario set is an argument of both (`problem.gradient(z, problem.scenarios.scenarios)`), not a
+constant folded into the compiled program: one compilation serves every set of the same size."""
 from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
@@ -12,7 +15,7 @@ import numpy as np
 from tune import config as C
 from tune import transform as T
 from twmm_jax import batch as B
-from twmm_jax import cost, sim
+from twmm_jax import cost, human, sim
 from twmm_jax import grad as G
 from twmm_jax import robot as rb
 from twmm_jax import scenarios as S
@@ -33,8 +36,8 @@ class Problem(NamedTuple):
     z0: np.ndarray  # the start (the base's values) in transformed coordinates
     scenarios: S.ScenarioSet
     n_steps: int
-    gradient: Callable  # z -> grad.Gradient over the set (MJX)
-    evaluate: Callable  # z -> batch.Evaluation over the set (the configured engine)
+    gradient: Callable  # (z, scenarios) -> grad.Gradient over the stacked set (MJX)
+    evaluate: Callable  # (z, scenarios) -> batch.Evaluation over the stacked set (the configured engine)
     engine: str
 
 
@@ -70,13 +73,13 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
     loss = G.make_loss(robot, n_steps, names, weights=weights, design=design, truncate_every=t["truncate_every"] or None)
     gradient_theta = G.make_gradient(lambda z, b, sc: loss(z_to_theta(z), b, sc), t["gradient_mode"])
 
-    def gradient(z: jax.Array) -> G.Gradient:
-        return gradient_theta(z, base, scen.scenarios)
+    def gradient(z: jax.Array, scenarios: human.Scenario) -> G.Gradient:
+        return gradient_theta(z, base, scenarios)
 
     set_evaluate = B.make_set_evaluate(robot, n_steps, weights=weights, engine=t["engine"], design=design)
 
-    def evaluate(z: jax.Array) -> B.Evaluation:
-        return set_evaluate(G.with_values(base, names, z_to_theta(z)), scen.scenarios)
+    def evaluate(z: jax.Array, scenarios: human.Scenario) -> B.Evaluation:
+        return set_evaluate(G.with_values(base, names, z_to_theta(z)), scenarios)
 
     return Problem(names, low, high, base, z0, scen, n_steps, gradient, evaluate, t["engine"])
 
