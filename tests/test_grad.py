@@ -1,9 +1,9 @@
 """grad.py, as the tuner runs it: the tuner's own optimiser step (tune.methods.step_fn: twmm_jax.grad
 composed with tune.transform's coordinates) against central differences of the set's loss (float64)
 at three parameter points, for every tunable parameter; a scenario whose gradient is not finite is
-left out of its set's mean; forward mode equals reverse mode; bad input. Every MJX check is one of
-two compiled programs, the tuner's step (reverse mode) and its gradient in forward mode (conftest). (Over the paper's
-whole scenario: test_grad_whole_task.py.)"""
+left out of its set's mean; forward mode equals reverse mode; bad input. Every MJX check runs one
+of two compiled programs, the tuner's step (reverse mode) and its gradient in forward mode
+(conftest). (Over the paper's whole scenario: test_grad_whole_task.py.)"""
 import jax
 import jax.numpy as jnp
 import numpy as np
