@@ -14,6 +14,7 @@ import optax
 
 from tune import problem as PR
 from tune.problem import Problem
+from twmm_jax import human
 
 
 def make_optimizer(t: dict[str, Any]) -> optax.GradientTransformation:
@@ -79,7 +80,8 @@ class Gradient:
         z, opt_state = state["z"], state["opt_state"]
         if self.sharding is not None:
             z, opt_state = jax.device_put((z, opt_state), self.sharding)
-        new_z, new_opt, loss, aux, gnorm, finite = jax.device_get(self.step(z, opt_state, self.problem.scenarios.scenarios))
+        result = self.step(z, opt_state, self.problem.scenarios.scenarios)
+        new_z, new_opt, loss, aux, gnorm, finite = jax.device_get(result)
         evaluated = np.asarray(jax.device_get(z))
         return {"z": np.asarray(new_z), "opt_state": new_opt}, evaluated, loss, aux, gnorm, finite
 
@@ -103,7 +105,7 @@ class _BlackBox:
         return loss, aux, np.full(z.shape[0], np.nan), finite
 
 
-def _loss_and_aux(problem: Problem, z: jax.Array, scenarios):
+def _loss_and_aux(problem: Problem, z: jax.Array, scenarios: human.Scenario):
     """The forward loss over the set and what the history records (the problem's engine)."""
     ev = problem.evaluate(z, scenarios)
     return ev.loss, {**PR.record(ev), "dropped": jnp.zeros((), jnp.int32)}
