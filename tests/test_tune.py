@@ -105,6 +105,13 @@ def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
     assert df[df.params == "paper"].burden_vs_paper.abs().max() == pytest.approx(0.0)
     paper_rows = df[df.params == "paper"]
     assert (paper_rows.upright == paper_rows.scenarios - paper_rows.falls).all()
+    per = pd.read_csv(out / "evaluation_scenarios.csv")  # the group table's rows are means over these
+    assert len(per) == df.scenarios.sum()
+    for (grp, name), rows in per.groupby(["group", "params"]):
+        row = df[(df.group == grp) & (df.params == name)].iloc[0]
+        assert len(rows) == row.scenarios and rows.force_rms.mean() == pytest.approx(row.force_rms, rel=1e-12)
+        assert rows.force_peak.max() == pytest.approx(row.force_peak, rel=1e-12) and rows.falls.sum() == row.falls
+    assert not per.duplicated(["group", "scenario", "params"]).any()  # one row per scenario and set
     engines = pd.read_csv(out / "engines.csv")
     assert set(engines.engine) == {"mjx", "c"} and set(engines.params) == {"table_iv", "paper", "tuned"}
     for name in ("table_iv", "paper", "tuned"):  # float64, the same closed loop: the engines agree

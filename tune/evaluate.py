@@ -15,7 +15,8 @@ run's engine over each scenario's whole length (whatever horizon the run trained
 paper's scenario again on both engines (MJX and MuJoCo's C engine) side by side: a tuned
 improvement that holds in one engine only is flagged (on a CPU, where MJX is the slow engine, over
 its first CPU_ENGINE_CHECK_S seconds unless --engines-horizon says otherwise). Writes
-DIR/evaluation.csv, DIR/engines.csv, DIR/paper_vs_tuned.png (from the paper group's rollouts) and,
+DIR/evaluation.csv, DIR/evaluation_scenarios.csv (the same metrics per scenario: which one a set
+falls in, which one its mean hides), DIR/engines.csv, DIR/paper_vs_tuned.png (from the paper group's rollouts) and,
 from the command, DIR/tuned.gif (the tuned gains on the paper's scenario, animated).
 """
 from __future__ import annotations
@@ -139,7 +140,7 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
     cands = candidates(best)
     batch = P.stack(list(cands.values()))
     # groups of about the same length share a batch (one compiled function each): fewer padded steps
-    rows = []
+    rows, per_scenario = [], []
     for bucket in _buckets(sets):
         labels = [(grp, label) for grp in bucket for label in sets[grp].labels]
         items = [jax.tree.map(lambda a, i=i: a[i], sets[grp].scenarios) for grp in bucket for i in range(sets[grp].size)]
@@ -167,6 +168,13 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
             for i, name in enumerate(cands):
                 row = _row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], groups_of == grp)
                 rows.append({**row, **_upright_change(ev.metrics, i, paper, groups_of == grp)})
+        for j, (grp, label) in enumerate(labels):
+            one = np.zeros(len(labels), bool)
+            one[j] = True
+            for i, name in enumerate(cands):
+                row = _row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], one)
+                del row["scenarios"]
+                per_scenario.append({"group": grp, "scenario": label, **row})
     df = pd.DataFrame(rows)
     df["group"] = pd.Categorical(df["group"], GROUPS, ordered=True)
     df = df.sort_values(["group"], kind="stable").reset_index(drop=True)
@@ -174,6 +182,10 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
     ref = df[df["params"] == "paper"].set_index("group")["force_rms"]
     df["burden_vs_paper"] = df["force_rms"] / df["group"].map(ref) - 1.0
     df.to_csv(out / "evaluation.csv", index=False)
+    scenario_rows = pd.DataFrame(per_scenario)
+    scenario_rows["group"] = pd.Categorical(scenario_rows["group"], GROUPS, ordered=True)
+    scenario_rows = scenario_rows.sort_values(["group"], kind="stable").reset_index(drop=True)
+    scenario_rows.to_csv(out / "evaluation_scenarios.csv", index=False)
 
     engines = None
     if check_engines:
@@ -265,7 +277,8 @@ def main(argv=None) -> int:
         print(format_table(df))
         if engines is not None:
             print(format_engines(engines))
-        print(f"wrote {out / 'evaluation.csv'}" + (f" and {out / 'engines.csv'}" if engines is not None else ""))
+        print(f"wrote {out / 'evaluation.csv'}, {out / 'evaluation_scenarios.csv'}"
+              + (f" and {out / 'engines.csv'}" if engines is not None else ""))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
