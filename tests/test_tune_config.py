@@ -9,6 +9,7 @@ from tune import config as C
 from tune import methods as M
 from tune import optimize as O
 from tune import transform as T
+from twmm_jax import cost
 from twmm_jax.control import params as P
 
 
@@ -28,6 +29,12 @@ def test_defaults_resolve_for_cpu_and_gpu():
     assert M.iterations_for("cmaes", gpu, len(C.DEFAULT_PARAMS), n_sc) == 6 and gpu["popsize"] == 256
     assert {"follow_d", "follow_m", "load_bandwidth", "v_a", "alpha"} <= set(C.DEFAULT_PARAMS) <= set(P.TUNABLE)
     assert "q0_weight" not in P.TUNABLE
+    # the GPU's search prices the balance deviation harder (README, "GPU"); the CPU's keeps the loss's
+    # own scale; a flag still sets it on either
+    assert C.defaults(False)["weights"] == cost.LossWeights()._asdict()
+    assert C.defaults(True)["weights"] == {**cost.LossWeights()._asdict(), "balance_scale": 0.02}
+    args = O.parser().parse_args(["--weights.balance_scale", "0.1"])
+    assert O.configuration(args, gpu=True)["weights"]["balance_scale"] == 0.1
 
 
 def test_file_then_flags_override(tmp_path):

@@ -94,10 +94,14 @@ CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 20.0, "precision": "float64",
 # A GPU takes the full size: CMA-ES on MJX over the paper's whole scenario and 15 partners, 256
 # candidates a generation (4,096 rollouts in one batch: 66 s a generation on one H200), 6 generations.
 # The gradient over the whole scenario costs ~5 ms a step in sequence whatever the batch (over 4 h
-# for 60 iterations: README, "GPU"); a larger population is nearly free.
+# for 60 iterations: README, "GPU"); a larger population is nearly free. Its search prices the
+# balance deviation 2.5x harder than LossWeights' 0.05 rad: measured (README, "GPU"), at 0.02 rad it
+# keeps the working gains' balance and transfers better held out for a little of the saving; the
+# CPU's 108 candidates lose most of their saving at 0.02 (README, "The CPU default"), so it keeps 0.05.
 GPU_PARTNERS, GPU_POPSIZE, GPU_GENERATIONS = 15, 256, 6
 GPU_SIZE = {"tune": {"method": "cmaes", "popsize": GPU_POPSIZE,
                      "budget": GPU_GENERATIONS * GPU_POPSIZE * (1 + GPU_PARTNERS)},  # rollouts: the paper's + partners
+            "weights": {"balance_scale": 0.02},
             "scenarios": {"names": ["paper"], "n_random": GPU_PARTNERS, **PARTNERS},
             "evaluate": {"n_random": 8}}
 SECTIONS = ("tune", "bounds", "weights", "controller", "scenarios", "evaluate")
@@ -110,7 +114,7 @@ def defaults(gpu: bool) -> dict[str, Any]:
     return {
         "tune": {**TUNE_DEFAULTS, **size["tune"]},
         "bounds": {},
-        "weights": cost.LossWeights()._asdict(),
+        "weights": {**cost.LossWeights()._asdict(), **size.get("weights", {})},
         "controller": ctl.Design()._asdict(),
         "scenarios": {**S.SetSpec()._asdict(), **size["scenarios"]},
         "evaluate": {**held._asdict(), **size["evaluate"]},
