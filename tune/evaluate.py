@@ -16,8 +16,9 @@ paper's scenario again on both engines (MJX and MuJoCo's C engine) side by side:
 improvement that holds in one engine only is flagged (on a CPU, where MJX is the slow engine, over
 its first CPU_ENGINE_CHECK_S seconds unless --engines-horizon says otherwise). Writes
 DIR/evaluation.csv, DIR/evaluation_scenarios.csv (the same metrics per scenario: which one a set
-falls in, which one its mean hides), DIR/engines.csv, DIR/paper_vs_tuned.png (from the paper group's rollouts) and,
-from the command, DIR/tuned.gif (the tuned gains on the paper's scenario, animated).
+falls in, which one a group's mean hides), DIR/engines.csv, DIR/paper_vs_tuned.png (from the paper
+group's rollouts) and, from the command, DIR/tuned.gif (the tuned gains on the paper's scenario,
+animated).
 """
 from __future__ import annotations
 
@@ -175,17 +176,11 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
                 row = _row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], one)
                 del row["scenarios"]
                 per_scenario.append({"group": grp, "scenario": label, **row})
-    df = pd.DataFrame(rows)
-    df["group"] = pd.Categorical(df["group"], GROUPS, ordered=True)
-    df = df.sort_values(["group"], kind="stable").reset_index(drop=True)
-    df["group"] = df["group"].astype(str)
+    df = _in_group_order(pd.DataFrame(rows))
     ref = df[df["params"] == "paper"].set_index("group")["force_rms"]
     df["burden_vs_paper"] = df["force_rms"] / df["group"].map(ref) - 1.0
     df.to_csv(out / "evaluation.csv", index=False)
-    scenario_rows = pd.DataFrame(per_scenario)
-    scenario_rows["group"] = pd.Categorical(scenario_rows["group"], GROUPS, ordered=True)
-    scenario_rows = scenario_rows.sort_values(["group"], kind="stable").reset_index(drop=True)
-    scenario_rows.to_csv(out / "evaluation_scenarios.csv", index=False)
+    _in_group_order(pd.DataFrame(per_scenario)).to_csv(out / "evaluation_scenarios.csv", index=False)
 
     engines = None
     if check_engines:
@@ -211,6 +206,15 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
         engines["engines_agree"] = abs(change["mjx"] - change["c"]) <= ENGINE_TOL
         engines.to_csv(out / "engines.csv", index=False)
     return df, engines
+
+
+def _in_group_order(frame):
+    """The rows sorted by GROUPS' order (stable: within a group, as they came)."""
+    import pandas as pd
+
+    frame = frame.assign(group=pd.Categorical(frame["group"], GROUPS, ordered=True))
+    frame = frame.sort_values(["group"], kind="stable").reset_index(drop=True)
+    return frame.assign(group=frame["group"].astype(str))
 
 
 def _buckets(sets) -> list[tuple[str, ...]]:
