@@ -14,9 +14,11 @@ Both are the same three pure functions, so `sim.make_rollout` runs one scan body
   step reads (time, qpos, qvel, the solver's warm start) and what the controller and the human
   model read after it (site_xpos, cvel, subtree_com, exactly the fields of mjx.Data that
   `robot.sense` and `robot.truth` use). Under vmap the callback gets the whole batch in one call
-  and steps it over a pool of threads, each with its own MjModel and MjData. Forward only (a
-  gradient through it is an error), the fast engine on a CPU: a physics step costs ~10 us in C
-  against ~1.3 ms for MJX on this project's 2-core CPU.
+  and steps it on one thread by default (`threads=N`: a pool of N, each with its own MjModel and
+  MjData; the per-item Python holds the GIL, so on the 2-core CPU two threads step a batch 1.6x
+  slower than one: benchmarks/NOTES.md). Forward only (a gradient through it is an error), the
+  fast engine on a CPU: a physics step costs ~10 us in C against ~1.3 ms for MJX on this
+  project's 2-core CPU.
 
 The C engine's state lives in JAX arrays of the current precision: under float32 it is rounded to
 float32 between steps, as MJX's own float32 state is.
@@ -24,7 +26,6 @@ float32 between steps, as MJX's own float32 state is.
 from __future__ import annotations
 
 import copy
-import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, NamedTuple
@@ -39,7 +40,9 @@ from twmm_jax import human
 from twmm_jax import robot as rb
 
 ENGINES = ("mjx", "c")
-_BAD = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+_S = mujoco.mjtState
+_GET = _S.mjSTATE_TIME | _S.mjSTATE_QPOS | _S.mjSTATE_QVEL | _S.mjSTATE_WARMSTART  # what a step leaves
+_SET = _GET | _S.mjSTATE_CTRL  # what a step reads besides the hand's mass and wrench
 
 
 class Engine(NamedTuple):
@@ -65,7 +68,8 @@ class CState(NamedTuple):
 
 
 def make(robot: rb.Robot, name: str = "mjx", *, threads: int | None = None) -> Engine:
-    """The engine called `name` ('mjx' or 'c') for a loaded robot; threads: the C engine's pool size."""
+    """The engine called `name` ('mjx' or 'c') for a loaded robot; threads: the C engine's pool size
+    (default 1: see the module docstring)."""
     if name == "mjx":
         return _mjx_engine(robot)
     if name == "c":
@@ -108,6 +112,14 @@ class _Stepper:
         self.threads = max(1, threads)
         self.models = [copy.deepcopy(robot.mj_model) for _ in range(self.threads)]
         self.datas = [mujoco.MjData(m) for m in self.models]
+        m = self.models[0]
+        w_in, w_out = self.sizes()
+        nset, nget = sum(w_in[:5]), sum(w_out[:4])
+        if m.na or mujoco.mj_stateSize(m, _SET) != nset or mujoco.mj_stateSize(m, _GET) != nget:
+            raise ValueError("the C engine packs [time, qpos, qvel, warm start, ctrl]: a model with actuator "
+                             "activations (na > 0) needs another layout")
+        cut = np.cumsum((0,) + w_out)
+        self._layout = (nset, nget, (nset, nset + 6), tuple(zip(cut[4:7], cut[5:8])))
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
 
@@ -117,40 +129,40 @@ class _Stepper:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="twmm-c-engine")
             return self._pool
 
-    def _run(self, k: int, lo: int, hi: int, inp: tuple, out: tuple) -> None:
+    def _run(self, k: int, lo: int, hi: int, flat: np.ndarray, result: np.ndarray, active: np.ndarray,
+             sane: np.ndarray) -> None:
+        """Step items lo..hi of the packed rows on worker k's MjModel and MjData.
+
+        The packed input starts with [time, qpos, qvel, warm start, ctrl], which is mj_setState's
+        layout for _SET, and the output with [time, qpos, qvel, warm start], mj_getState's for _GET:
+        one call each way instead of a numpy copy per field (the per-item Python is what the
+        callback's time goes on; the step itself releases the GIL).
+        """
         m, d = self.models[k], self.datas[k]
-        time, qpos, qvel, warm, ctrl, force, mass, active, sane = inp
-        o_time, o_qpos, o_qvel, o_warm, o_site, o_cvel, o_com = out
+        nset, nget, (force, mass), (site, cvel, com) = self._layout
         hand = self.hand
-        # numpy views of the MjData's buffers, taken once (each attribute access builds a new view)
-        body_mass, d_qpos, d_qvel, d_warm, d_ctrl, d_xfrc = m.body_mass, d.qpos, d.qvel, d.qacc_warmstart, d.ctrl, d.xfrc_applied
-        d_site, d_cvel, d_com = d.site_xpos, d.cvel, d.subtree_com
+        body_mass, d_xfrc = m.body_mass, d.xfrc_applied
+        d_site, d_cvel, d_com = d.site_xpos.reshape(-1), d.cvel.reshape(-1), d.subtree_com.reshape(-1)
         step = self.dt
+        set_state, get_state, mj_step = mujoco.mj_setState, mujoco.mj_getState, mujoco.mj_step
         for i in range(lo, hi):
+            row, out = flat[i], result[i]
             if not active[i] or not sane[i]:
-                o_time[i], o_qpos[i], o_qvel[i], o_warm[i] = time[i], qpos[i], qvel[i], warm[i]
-                o_site[i], o_cvel[i], o_com[i] = np.nan, np.nan, np.nan
+                out[:nget] = row[:nget]
+                out[nget:] = np.nan
                 if not sane[i]:
-                    o_qpos[i] = np.nan
+                    out[1:1 + m.nq] = np.nan
                 continue
-            body_mass[hand] = mass[i]
-            d.time = time[i]
-            d_qpos[:] = qpos[i]
-            d_qvel[:] = qvel[i]
-            d_warm[:] = warm[i]
-            d_ctrl[:] = ctrl[i]
-            d_xfrc[hand] = force[i]
-            mujoco.mj_step(m, d)
-            o_time[i] = d.time
-            o_qpos[i] = d_qpos
-            o_qvel[i] = d_qvel
-            o_warm[i] = d_warm
-            o_site[i] = d_site
-            o_cvel[i] = d_cvel
-            o_com[i] = d_com
-            if abs(o_time[i] - time[i] - step) > 0.5 * step:  # a bad acceleration reset the data (and its time)
-                o_qpos[i] = np.nan
-                o_qvel[i] = np.nan
+            body_mass[hand] = row[mass]
+            set_state(m, d, row[:nset], _SET)
+            d_xfrc[hand] = row[force:force + 6]
+            mj_step(m, d)
+            get_state(m, d, out[:nget], _GET)
+            out[site[0]:site[1]] = d_site
+            out[cvel[0]:cvel[1]] = d_cvel
+            out[com[0]:com[1]] = d_com
+            if abs(out[0] - row[0] - step) > 0.5 * step:  # a bad acceleration reset the data (and its time)
+                out[1:nget - m.nv] = np.nan
 
     def sizes(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """Widths of the packed input [time, qpos, qvel, warm start, ctrl, hand wrench, hand mass, active]
@@ -166,26 +178,19 @@ class _Stepper:
         packed = np.asarray(packed)
         lead = packed.shape[:-1]
         n = int(np.prod(lead, dtype=int))
-        m = self.models[0]
-        w_in, w_out = self.sizes()
-        flat = packed.reshape(n, -1).astype(np.float64)
-        parts = np.split(flat, np.cumsum(w_in)[:-1], axis=1)
-        active = parts[7][:, 0] > 0.5
+        flat = np.ascontiguousarray(packed.reshape(n, -1), dtype=np.float64)
+        active = flat[:, -1] > 0.5
         # a non-finite or huge input would make MuJoCo print a warning and reset the data: such an
         # item comes back non-finite without a step; an inactive one comes back as it went in
         sane = np.all(np.isfinite(flat[:, :-1]) & (np.abs(flat[:, :-1]) < 1e9), axis=1)
-        inp = (parts[0][:, 0],) + tuple(parts[1:6]) + (parts[6][:, 0], active, sane)
-        result = np.empty((n, sum(w_out)))
-        cuts = np.cumsum((0,) + w_out)
-        out = tuple(result[:, a:b] for a, b in zip(cuts[:-1], cuts[1:]))
-        out = (result[:, 0],) + out[1:4] + (out[4].reshape(n, m.nsite, 3), out[5].reshape(n, m.nbody, 6),
-                                            out[6].reshape(n, m.nbody, 3))
+        result = np.empty((n, sum(self.sizes()[1])))
         workers = min(self.threads, n)
         if workers <= 1:
-            self._run(0, 0, n, inp, out)
+            self._run(0, 0, n, flat, result, active, sane)
         else:
             bounds = np.linspace(0, n, workers + 1).astype(int)
-            jobs = [self.pool().submit(self._run, k, bounds[k], bounds[k + 1], inp, out) for k in range(workers)]
+            jobs = [self.pool().submit(self._run, k, bounds[k], bounds[k + 1], flat, result, active, sane)
+                    for k in range(workers)]
             for j in jobs:
                 j.result()
         return result.reshape(lead + (-1,)).astype(packed.dtype)
@@ -198,7 +203,7 @@ def _c_state_arrays(d: mujoco.MjData) -> tuple:
 
 
 def _c_engine(robot: rb.Robot, threads: int | None) -> Engine:
-    stepper = _Stepper(robot, threads or min(16, os.cpu_count() or 1))
+    stepper = _Stepper(robot, threads or 1)
 
     m0 = robot.mj_model
     shapes = ((), (m0.nq,), (m0.nv,), (m0.nv,), (m0.nsite, 3), (m0.nbody, 6), (m0.nbody, 3))
