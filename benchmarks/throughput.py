@@ -3,7 +3,8 @@
 Each row names the device, batch, horizon, precision, mode and the command. Modes:
 - forward: the closed loop (controller and human in the loop) in MJX, metrics only, vmapped over a batch;
 - c-closed-loop: the same closed loop around MuJoCo's C engine (engine="c": the controller vmapped
-  in JAX, one callback per time step stepping the whole batch over the CPU's threads);
+  in JAX, one callback per time step stepping the whole batch; `--c-threads` the stepper's threads);
+- c-stepper: that callback alone (the physics and its per-item packing, no controller);
 - grad-reverse / grad-forward: the gradient of the loss over the tunable gains, vmapped over the batch;
 - mjx-open-loop: mjx.step alone replaying a recorded control sequence (physics only);
 - c-rollout: mujoco.rollout on all CPU threads replaying the same sequence (native MuJoCo);
@@ -22,6 +23,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.throughput")
     ap.add_argument("--batches", default="1,256,1024,4096", help="comma-separated batch sizes (MJX closed loop)")
     ap.add_argument("--c-batches", default="", help="batch sizes for the C-engine closed loop ('' for none)")
+    ap.add_argument("--stepper-batches", default="", help="batch sizes for the C engine's stepper alone (physics, no controller)")
+    ap.add_argument("--c-threads", default="1", help="comma-separated thread counts of the C engine's stepper")
     ap.add_argument("--grad-batches", default="256", help="batch sizes for the gradient rows ('' for none)")
     ap.add_argument("--grad-modes", default="reverse", help="comma-separated gradient modes: reverse, forward")
     ap.add_argument("--horizon", type=float, default=None, help="seconds simulated (default: the whole scenario)")
@@ -71,14 +74,27 @@ def main(argv=None) -> int:
 
     import os
 
-    for engine, mode, batches, where in (("mjx", "forward", args.batches, device_name),
-                                         ("c", "c-closed-loop", args.c_batches, f"cpu: {os.cpu_count()} threads")):
+    from twmm_jax import engine as E
+
+    c_threads = [int(x) for x in args.c_threads.split(",") if x] if args.c_batches else []
+    engines = [("mjx", "forward", args.batches, device_name)] + [
+        (E.make(robot, "c", threads=k), "c-closed-loop", args.c_batches,
+         f"cpu: {os.cpu_count()} cores, {k} stepper thread{'s' if k > 1 else ''}") for k in c_threads]
+    for engine, mode, batches, where in engines:
+        batch_sizes = [int(x) for x in batches.split(",") if x]
+        if not batch_sizes:
+            continue
         fwd = jax.jit(jax.vmap(B.make_evaluate(robot, n, engine=engine), in_axes=(0, None)))
-        for b in [int(x) for x in batches.split(",") if x]:
+        for b in batch_sizes:
             first, run = timed(fwd, varied_params(b), sc)
             rows.append(dict(device=where, batch=b, horizon_steps=n, precision=args.precision, mode=mode,
                              compile_s=round(first - run, 2), run_s=round(run, 3), steps_per_s=b * n / run,
                              peak_bytes=peak_memory() if engine == "mjx" else None, command=command))
+            print(json.dumps(rows[-1]), flush=True)
+
+    for b in [int(x) for x in args.stepper_batches.split(",") if x]:
+        for k in [int(x) for x in args.c_threads.split(",") if x]:
+            rows.append(_stepper_row(robot, b, k, min(n, 500), command))
             print(json.dumps(rows[-1]), flush=True)
 
     open_batches = [int(x) for x in args.open_loop_batches.split(",") if x]
@@ -142,6 +158,35 @@ def format_table(rows) -> str:
                      f"{f(r['compile_s'], '.1f'):>11}{f(r['run_s'], '.3f'):>9}{f(r['steps_per_s'], '.3g'):>12}"
                      f"{f(peak, '.2f'):>10}{f(rate, '.3g'):>15}")
     return "\n".join(lines)
+
+
+def _stepper_row(robot, batch, threads, steps, command):
+    """The C engine's callback alone: `steps` calls on `batch` packed rows of the robot at rest
+    (the physics and the per-item packing the closed loop pays, without the controller)."""
+    import os
+
+    import mujoco
+    import numpy as np
+
+    from twmm_jax import engine as E
+    from twmm_jax import sim
+
+    stepper = E._Stepper(robot, threads)
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(sim.rest_qpos(robot))
+    mujoco.mj_forward(m, d)
+    row = np.concatenate([[0.0], d.qpos, d.qvel, d.qacc_warmstart, np.zeros(m.nu), np.zeros(6),
+                          [float(m.body_mass[robot.idx.hand_body])], [1.0]])
+    packed = np.tile(row, (batch, 1))  # every call steps the same rows: a robot at rest, not falling
+    stepper(packed)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        stepper(packed)
+    run = time.perf_counter() - t0
+    return dict(device=f"cpu: {os.cpu_count()} cores, {threads} stepper thread{'s' if threads > 1 else ''}", batch=batch,
+                horizon_steps=steps, precision="float64", mode="c-stepper", compile_s=0.0, run_s=round(run, 3),
+                steps_per_s=batch * steps / run, peak_bytes=None, command=command)
 
 
 def _open_loop(robot, sc, n, batches, native_batches, device_name, precision, command, peak_memory):
