@@ -260,6 +260,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-engine-check", action="store_true", help="skip the paper scenario on both engines")
     ap.add_argument("--horizon", type=float, default=0.0, help="seconds of every scenario (default 0: each whole)")
     ap.add_argument("--no-animation", action="store_true", help="skip DIR/tuned.gif")
+    ap.add_argument("--precision", choices=("float32", "float64"), default=None,
+                    help="of the rollouts (default: the run's; float64 judges a float32 run more exactly)")
     ap.add_argument("--engines-horizon", type=float, default=None,
                     help=f"seconds of the paper scenario on both engines (0: whole; default: whole, or "
                          f"{CPU_ENGINE_CHECK_S:g} s on a CPU)")
@@ -269,7 +271,7 @@ def main(argv=None) -> int:
         if not (out / "config.toml").exists():
             raise ValueError(f"{out} has no config.toml: not a tuning run")
         with open(out / "config.toml", "rb") as f:
-            prec = tomllib.load(f).get("tune", {}).get("precision", "float32")
+            prec = args.precision or tomllib.load(f).get("tune", {}).get("precision", "float32")
         from twmm_jax import precision
 
         precision.set_precision(prec)

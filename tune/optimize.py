@@ -4,6 +4,7 @@
     python -m tune.optimize --config my.toml --iterations 100 --out DIR
     python -m tune.optimize --method cmaes --out DIR            # a baseline, same rollout budget
     python -m tune.optimize --resume DIR                        # continue a killed run
+    python -m tune.optimize --size cpu --out DIR                # the CPU default's size on any device
 
 Every config key is a flag: [tune] keys as --key (dashes for underscores), the other sections as
 --section.key (e.g. --weights.burden 2, --scenarios.n_random 3, --bounds.wheel_kp 100,5000).
@@ -63,6 +64,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", help="the run directory")
     ap.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     ap.add_argument("--devices", type=int, default=None, help="use only this many local devices")
+    ap.add_argument("--size", choices=("cpu", "gpu"), default=None,
+                    help="the defaults of a CPU or a GPU run, whatever the device (default: the device's)")
     ap.add_argument("--no-evaluate", action="store_true", help="skip the held-out evaluation at the end")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: stop cleanly
@@ -138,7 +141,7 @@ def run(args) -> int:
         if not args.out:
             raise ValueError("--out DIR is required (or --resume DIR)")
         gpu = _device_is_gpu()
-        cfg = configuration(args, gpu)
+        cfg = configuration(args, gpu if args.size is None else args.size == "gpu")
         if cfg["tune"]["engine"] == "auto":  # resolved once, and written: a resumed run keeps it
             cfg["tune"]["engine"] = "mjx" if gpu else "c"
         out = pathlib.Path(args.out)

@@ -1,0 +1,71 @@
+"""tune.compare: every method gets the same rollout budget, a DIR keeps its configuration, its own
+flags are refused as pass-through, and (slow) the black-box pair end to end, judged the same way."""
+import json
+
+import pandas as pd
+import pytest
+
+from tune import compare as CMP
+from tune import config as C
+
+
+def test_every_method_gets_the_cpu_defaults_budget():
+    cfg = C.resolve(C.defaults(gpu=False))  # 16 parameters, 324 rollouts, 3 scenarios
+    plan = CMP.plan(cfg, 3)
+    assert plan["gradient"] == {"starts": 12, "iterations": 9}  # CMA-ES's 4 + 3 ln 16 = 12 a generation
+    assert plan["cmaes"] == plan["random"] == {"budget": 324, "popsize": 12}
+    spent = {m: (p.get("budget") or p["starts"] * p["iterations"] * 3) for m, p in plan.items()}
+    assert set(spent.values()) == {324}
+
+
+def test_a_budget_between_iterations_is_rounded_down_for_all_and_too_small_is_an_error():
+    cfg = C.resolve(C.merge(C.defaults(gpu=False), {"tune": {"budget": 80, "popsize": 6}}))
+    plan = CMP.plan(cfg, 3)  # 18 rollouts an iteration: 4 iterations, 72 rollouts
+    assert plan["gradient"] == {"starts": 6, "iterations": 4} and plan["cmaes"]["budget"] == 72
+    small = C.resolve(C.merge(C.defaults(gpu=False), {"tune": {"budget": 10}}))
+    with pytest.raises(ValueError, match="buys no iteration of 12 candidates x 3 scenarios"):
+        CMP.plan(small, 3)
+
+
+@pytest.mark.parametrize("flag", ["--method=cmaes", "--out", "--resume", "--no-evaluate"])
+def test_its_own_flags_are_refused_as_pass_through(flag):
+    with pytest.raises(ValueError, match=f"{flag.split('=')[0]} is set by tune.compare itself"):
+        CMP._resolved([flag, "x"] if flag in ("--out", "--resume") else [flag])
+
+
+def test_unknown_method_and_a_changed_configuration_are_errors(tmp_path, capsys):
+    assert CMP.main(["--out", str(tmp_path), "--methods", "gradient,annealing"]) == 2
+    assert "unknown method 'annealing' in --methods" in capsys.readouterr().err
+    cfg, _ = CMP._resolved([])
+    import tomli_w
+
+    (tmp_path / CMP.COMPARE).write_bytes(tomli_w.dumps(CMP._shared(cfg)).encode())
+    # the same configuration passes the check (and would search); another one stops before anything runs
+    assert CMP.main(["--out", str(tmp_path), "--horizon", "5", "--no-judge"]) == 2
+    err = capsys.readouterr().err
+    assert "was started with another configuration (differs in tune.horizon)" in err
+    assert not (tmp_path / "gradient").exists()
+
+
+@pytest.mark.slow
+def test_black_box_pair_end_to_end_on_one_budget(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    flags = ["--horizon", "0.05", "--scenarios.n_random", "0", "--evaluate.n_random", "0", "--budget", "8",
+             "--popsize", "4", "--no-progress"]
+    assert CMP.main(["--out", str(out), "--methods", "cmaes,random", "--judge-horizon", "0.1", *flags]) == 0
+    df = pd.read_csv(out / "compare.csv")
+    assert df["method"].tolist() == ["cmaes", "random"]
+    assert (df["rollouts"] == 8).all()  # two iterations of 4 candidates x 1 scenario each
+    for m in ("cmaes", "random"):
+        ev = pd.read_csv(out / m / "evaluation.csv")
+        row = df[df["method"] == m].iloc[0]
+        tuned = ev[(ev["group"] == "held_out") & (ev["params"] == "tuned")].iloc[0]
+        assert row["held_out_force_rms"] == pytest.approx(tuned["force_rms"])
+        assert json.loads((out / m / "compare_judged.json").read_text())["engine"] == "c"
+        # the re-scored training loss is the run's own (both on the C engine here; float64 against float64)
+        assert row["train_loss"] == pytest.approx(row["train_loss_run"], rel=1e-6)
+    assert "not yet run" in capsys.readouterr().err  # the gradient is named as missing, not silently left out
+    # a second call keeps both runs and their judging: nothing is searched again
+    before = (out / "cmaes" / "history.parquet").stat().st_mtime
+    assert CMP.main(["--out", str(out), "--methods", "cmaes,random", "--judge-horizon", "0.1", *flags]) == 0
+    assert (out / "cmaes" / "history.parquet").stat().st_mtime == before
