@@ -69,3 +69,20 @@ def test_black_box_pair_end_to_end_on_one_budget(tmp_path, capsys):
     before = (out / "cmaes" / "history.parquet").stat().st_mtime
     assert CMP.main(["--out", str(out), "--methods", "cmaes,random", "--judge-horizon", "0.1", *flags]) == 0
     assert (out / "cmaes" / "history.parquet").stat().st_mtime == before
+
+
+def test_a_stopped_run_is_reported_with_what_it_spent_not_judged(tmp_path):
+    run = tmp_path / "gradient"
+    run.mkdir()
+    rows = [{"iteration": i, "start": s, "loss": 3.0 - i - 0.1 * s - (10 if (i, s) == (1, 1) else 0), "finite": True,
+             "fell": float((i, s) == (1, 1)), "rollouts": (i + 1) * 6, "elapsed_s": 100.0 * (i + 1)}
+            for i in range(2) for s in range(2)]
+    pd.DataFrame(rows).to_parquet(run / "history.parquet")
+    (run / CMP.RUN_INFO).write_text(json.dumps({"calls": [{"device": "1 x NVIDIA H100", "wall_s": 250.0, "exit": 130}]}))
+    df = CMP.progress(tmp_path, ["gradient"], {"gradient": 9})
+    r = df.iloc[0]
+    assert r["status"] == "stopped after 2 of 9 iterations" and r["rollouts"] == 12 and r["search_s"] == 200.0
+    assert r["train_loss_run"] == pytest.approx(2.0)  # the fallen (1, 1) is not a best, however low
+    assert r["start_loss_run"] == pytest.approx(2.9) and r["devices"] == "1 x NVIDIA H100"
+    assert "gradient: stopped after 2 of 9 iterations (12 rollouts, 200 s of search on 1 x NVIDIA H100)" in \
+        CMP.format_table(df)

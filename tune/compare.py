@@ -149,11 +149,19 @@ def run(args, rest: list[str]) -> int:
         print(f"searched {', '.join(methods)} in {out}; judge with `python -m tune.compare --out {out}` and the same flags",
               file=sys.stderr)
         return 0
+    import pandas as pd
+
     done = [m for m in METHODS if (out / m / "best_params.json").exists()]
-    missing = [m for m in METHODS if m not in done]
+    stopped = [m for m in METHODS if m not in done and (out / m / "history.parquet").exists()]
+    missing = [m for m in METHODS if m not in done and m not in stopped]
+    if not done and not stopped:
+        raise ValueError(f"no method has run in {out}")
     if args.judge_horizon < 0:
         raise ValueError(f"--judge-horizon must be >= 0 seconds, got {args.judge_horizon:g}")
-    df = judge(out, done, args.judge_engine, args.judge_precision, args.judge_horizon)
+    frames = [judge(out, done, args.judge_engine, args.judge_precision, args.judge_horizon)] if done else []
+    total = {m: flags[m].get("iterations") or flags[m]["budget"] // (flags[m]["popsize"] * n_sc) for m in METHODS}
+    frames += [progress(out, stopped, total)] if stopped else []
+    df = pd.concat(frames, ignore_index=True)
     df.to_csv(out / "compare.csv", index=False)
     print(format_table(df))
     if missing:
@@ -261,12 +269,40 @@ def judge(out: pathlib.Path, methods: list[str], engine: str, precision: str, ho
             row[f"{grp}_vs_paper_upright"] = r["burden_vs_paper_upright"]
         rows.append(row)
     df = pd.DataFrame(rows)
+    df["status"] = "finished"
     df["judge"] = f"{engine} engine, {precision}" + (f", {horizon:g} s of each scenario" if horizon else "")
     return df
 
 
+def progress(out: pathlib.Path, methods: list[str], total: dict[str, int]):
+    """Rows for runs that stopped before their last iteration: what they spent and their best so
+    far, in their own engine (not judged: a stopped run has no best_params.json)."""
+    import pandas as pd
+
+    rows = []
+    for m in methods:
+        h = pd.read_parquet(out / m / "history.parquet")
+        ok = h[h["finite"] & (h["fell"] < 0.5)]
+        info_path = out / m / RUN_INFO
+        info = json.loads(info_path.read_text()) if info_path.exists() else {"calls": []}
+        rows.append({"method": m, "status": f"stopped after {int(h['iteration'].max()) + 1} of {total[m]} iterations",
+                     "rollouts": int(h["rollouts"].max()), "search_s": float(h["elapsed_s"].max()),
+                     "wall_s": sum(c["wall_s"] for c in info["calls"]) or float("nan"),
+                     "devices": "; ".join(sorted({c["device"] for c in info["calls"]})) or "unrecorded",
+                     "train_loss_run": float(ok["loss"].min()) if len(ok) else float("nan"),
+                     "start_loss_run": float(h[h["iteration"] == 0]["loss"].min())})
+    return pd.DataFrame(rows)
+
+
 def format_table(df) -> str:
-    lines = [f"judged in the {df.iloc[0].judge}; train loss = the training problem's (paper gains: "
+    stopped = df[df["status"] != "finished"]
+    df = df[df["status"] == "finished"]
+    lines = [f"{r.method}: {r.status} ({r.rollouts} rollouts, {r.search_s:.0f} s of search on {r.devices}); best "
+             f"training loss so far {r.train_loss_run:.3f} in its own engine (first iteration's best {r.start_loss_run:.3f})"
+             for r in stopped.itertuples()]
+    if df.empty:
+        return "\n".join(lines)
+    lines += [f"judged in the {df.iloc[0].judge}; train loss = the training problem's (paper gains: "
              f"{df.iloc[0].paper_gains_train_loss:.3f}); RMS force change against the paper gains (upright)",
              f"{'method':<9}{'rollouts':>9}{'search s':>9}{'train loss':>11}{'(run)':>8}"
              f"{'paper RMS':>14}{'peak N':>7}{'balance':>8}{'held out RMS':>18}{'falls':>6}{'partners RMS':>18}{'falls':>6}"]
@@ -282,7 +318,7 @@ def format_table(df) -> str:
                  f"{r.held_out_paper_falls:>6}{0:>+11.0%}{'':>7}{r.partners_paper_falls:>6}")
     for r in df.itertuples():
         lines.append(f"{r.method}: searched on {r.devices}, {r.wall_s:.0f} s wall")
-    return "\n".join(lines)
+    return "\n".join(lines[len(stopped):] + lines[:len(stopped)])
 
 
 if __name__ == "__main__":
