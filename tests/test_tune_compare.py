@@ -36,6 +36,8 @@ def test_its_own_flags_are_refused_as_pass_through(flag):
 def test_unknown_method_and_a_changed_configuration_are_errors(tmp_path, capsys):
     assert CMP.main(["--out", str(tmp_path), "--methods", "gradient,annealing"]) == 2
     assert "unknown method 'annealing' in --methods" in capsys.readouterr().err
+    assert CMP.main(["--out", str(tmp_path), "--judge-horizon", "-1"]) == 2
+    assert "--judge-horizon must be >= 0 seconds, got -1" in capsys.readouterr().err
     cfg, _ = CMP._resolved([])
     import tomli_w
 

@@ -118,6 +118,8 @@ def run(args, rest: list[str]) -> int:
             raise ValueError(f"unknown method {m!r} in --methods; known: {', '.join(METHODS)}")
     if not methods:
         raise ValueError("--methods is empty")
+    if args.judge_horizon < 0:
+        raise ValueError(f"--judge-horizon must be >= 0 seconds, got {args.judge_horizon:g}")
     from twmm_jax import precision as PREC
 
     PREC.set_precision(args.judge_precision)  # this process only judges; each search sets its own
@@ -156,8 +158,6 @@ def run(args, rest: list[str]) -> int:
     missing = [m for m in METHODS if m not in done and m not in stopped]
     if not done and not stopped:
         raise ValueError(f"no method has run in {out}")
-    if args.judge_horizon < 0:
-        raise ValueError(f"--judge-horizon must be >= 0 seconds, got {args.judge_horizon:g}")
     frames = [judge(out, done, args.judge_engine, args.judge_precision, args.judge_horizon)] if done else []
     total = {m: flags[m].get("iterations") or flags[m]["budget"] // (flags[m]["popsize"] * n_sc) for m in METHODS}
     frames += [progress(out, stopped, total)] if stopped else []
