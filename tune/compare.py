@@ -107,8 +107,7 @@ def _resolved(rest: list[str]) -> tuple[dict[str, Any], argparse.Namespace]:
         if any(a == flag or a.startswith(flag + "=") for a in rest):
             raise ValueError(f"{flag} is set by tune.compare itself; leave it out")
     ns = OPT.parser().parse_args(rest + ["--out", "unused"])
-    gpu = OPT._device_is_gpu() if ns.size is None else ns.size == "gpu"
-    return OPT.configuration(ns, gpu), ns
+    return OPT.configuration(ns, OPT.sized_for_gpu(ns)), ns
 
 
 def run(args, rest: list[str]) -> int:
@@ -176,6 +175,19 @@ def _device() -> str:
     return D.describe(D.local_devices(None))
 
 
+def _run_info(run_dir: pathlib.Path) -> dict[str, Any]:
+    """DIR/METHOD/compare_run.json: the calls that searched there (device, wall s, exit code)."""
+    path = run_dir / RUN_INFO
+    return json.loads(path.read_text()) if path.exists() else {"calls": []}
+
+
+def _where(run_dir: pathlib.Path) -> dict[str, Any]:
+    """A table row's wall time (all calls) and devices of one method's search."""
+    calls = _run_info(run_dir)["calls"]
+    return {"wall_s": sum(c["wall_s"] for c in calls) or float("nan"),
+            "devices": "; ".join(sorted({c["device"] for c in calls})) or "unrecorded"}
+
+
 def _search(run_dir: pathlib.Path, method: str, flags: list[str], quiet: bool) -> None:
     """Run (or resume, or keep) one method's search; record where it ran and its wall time."""
     if (run_dir / "best_params.json").exists():
@@ -190,11 +202,10 @@ def _search(run_dir: pathlib.Path, method: str, flags: list[str], quiet: bool) -
     t0 = time.perf_counter()
     code = subprocess.call(cmd)
     wall = time.perf_counter() - t0
-    info_path = run_dir / RUN_INFO
-    info = json.loads(info_path.read_text()) if info_path.exists() else {"calls": []}
+    info = _run_info(run_dir)
     info["calls"].append({"device": _device(), "wall_s": wall, "exit": code})
     run_dir.mkdir(parents=True, exist_ok=True)
-    info_path.write_text(json.dumps(info, indent=1))
+    (run_dir / RUN_INFO).write_text(json.dumps(info, indent=1))
     if code != 0:
         raise ValueError(f"{method}'s run in {run_dir} stopped with exit code {code}; run the same command again "
                          f"to resume it")
@@ -251,13 +262,10 @@ def judge(out: pathlib.Path, methods: list[str], engine: str, precision: str, ho
     for m in methods:
         run_dir = out / m
         history = pd.read_parquet(run_dir / "history.parquet")
-        info = json.loads((run_dir / RUN_INFO).read_text()) if (run_dir / RUN_INFO).exists() else {"calls": []}
         best = json.loads((run_dir / "best_params.json").read_text())["best"]
         ev = pd.read_csv(run_dir / "evaluation.csv")
         row = {"method": m, "rollouts": int(history["rollouts"].max()), "search_s": float(history["elapsed_s"].max()),
-               "wall_s": sum(c["wall_s"] for c in info["calls"]) or float("nan"),
-               "devices": "; ".join(sorted({c["device"] for c in info["calls"]})) or "unrecorded",
-               "train_loss_run": float(best["loss"]), "train_loss": losses[m], "train_fell": fell[m],
+               **_where(run_dir), "train_loss_run": float(best["loss"]), "train_loss": losses[m], "train_fell": fell[m],
                "paper_gains_train_loss": paper_loss}
         for grp in JUDGED:
             for params, prefix in (("tuned", grp), ("paper", f"{grp}_paper")):
@@ -283,12 +291,9 @@ def progress(out: pathlib.Path, methods: list[str], total: dict[str, int]):
     for m in methods:
         h = pd.read_parquet(out / m / "history.parquet")
         ok = h[h["finite"] & (h["fell"] < 0.5)]
-        info_path = out / m / RUN_INFO
-        info = json.loads(info_path.read_text()) if info_path.exists() else {"calls": []}
         rows.append({"method": m, "status": f"stopped after {int(h['iteration'].max()) + 1} of {total[m]} iterations",
                      "rollouts": int(h["rollouts"].max()), "search_s": float(h["elapsed_s"].max()),
-                     "wall_s": sum(c["wall_s"] for c in info["calls"]) or float("nan"),
-                     "devices": "; ".join(sorted({c["device"] for c in info["calls"]})) or "unrecorded",
+                     **_where(out / m),
                      "train_loss_run": float(ok["loss"].min()) if len(ok) else float("nan"),
                      "start_loss_run": float(h[h["iteration"] == 0]["loss"].min())})
     return pd.DataFrame(rows)

@@ -126,6 +126,11 @@ def _device_is_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
+def sized_for_gpu(args) -> bool:
+    """Whether the defaults are a GPU run's: --size, or the device."""
+    return _device_is_gpu() if args.size is None else args.size == "gpu"
+
+
 def run(args) -> int:
     from twmm_jax import devices as D
 
@@ -141,7 +146,7 @@ def run(args) -> int:
         if not args.out:
             raise ValueError("--out DIR is required (or --resume DIR)")
         gpu = _device_is_gpu()
-        cfg = configuration(args, gpu if args.size is None else args.size == "gpu")
+        cfg = configuration(args, sized_for_gpu(args))
         if cfg["tune"]["engine"] == "auto":  # resolved once, and written: a resumed run keeps it
             cfg["tune"]["engine"] = "mjx" if gpu else "c"
         out = pathlib.Path(args.out)
