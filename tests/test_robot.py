@@ -108,6 +108,12 @@ def test_sense_reads_pitch_yaw_and_joints(robot):
     np.testing.assert_allclose(t.cp_pos, d.site_xpos[i.cp_site])
     mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, i.cp_site, vel, 0)
     np.testing.assert_allclose(t.cp_vel, vel[3:], atol=1e-12)
+    # the object's posture for the human's grip: link 5's x (its axis) and z axes, its angular velocity
+    frame = d.xmat[i.ee_body].reshape(3, 3)
+    np.testing.assert_allclose(t.obj_axis, frame[:, 0], atol=1e-12)
+    np.testing.assert_allclose(t.obj_up, frame[:, 2], atol=1e-12)
+    mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, i.ee_body, vel, 0)
+    np.testing.assert_allclose(t.obj_omega, vel[:3], atol=1e-12)
 
 
 def _torques(xp, t, qpos, qvel, hold, robot):

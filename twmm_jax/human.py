@@ -11,6 +11,12 @@ plane (the yaw of link 5) at its start, tau = K_yaw (psi_0 - psi) - D_yaw psi'. 
 human holds only a point, the robot pivots about the hand without changing q5, and the
 configuration control of eq. (34) turns the platform for ever. The paper gives no numbers:
 K_yaw = 10 N m/rad and D_yaw = 1 N m s/rad (a firm grip on a handle) are this project's choice.
+The grip also holds the object's roll about its own axis (link 5's, which joint 6 turns: the
+paper's "posture of the handled object") at its start: tau = K_roll (r_0 - r) - D_roll r' about
+that axis (HUMAN_ROLL_K, _D: a wrist's stiffness, critically damped on link 5). Without it the vertical torque above has a component along a tilted link 5 that nothing but
+joint 6's bearing friction resists, and the object spins in the human's hand during the hold (at
+about 8 rad/s with the working gains by 30 s into the paper's scenario) until the arm's loop goes
+unstable (`python -m twmm_jax.human_grip` measures both readings).
 """
 from __future__ import annotations
 
@@ -33,6 +39,12 @@ OBJECT_WEIGHT = 9.8  # N, downward at the end-effector (Section IV)
 PAPER_HEADING = 0.1  # rad
 HUMAN_YAW_K = 10.0  # N m/rad: the human's hold on the object's direction (not in the paper)
 HUMAN_YAW_D = 1.0  # N m s/rad
+# the same grip on the object's roll about link 5's axis (not in the paper): a wrist's stiffness, and
+# about the critical damping of link 5's roll, 2 sqrt(K I) = 0.09 N m s/rad (I = 2.1e-4 kg m^2 its
+# inertia about its axis in the MJCF). The hold is an applied torque, explicit in the 1 ms step:
+# a damping past 2 I / dt = 0.42 N m s/rad would make it unstable.
+HUMAN_ROLL_K = 10.0  # N m/rad
+HUMAN_ROLL_D = 0.1  # N m s/rad
 
 
 class Scenario(NamedTuple):
@@ -215,6 +227,25 @@ def yaw_torque(sc: Scenario, psi0: jax.Array, psi: jax.Array, psi_dot: jax.Array
     """The human's torque about the vertical holding the object's direction at psi0, N m."""
     err = jnp.arctan2(jnp.sin(psi0 - psi), jnp.cos(psi0 - psi))  # wrapped to (-pi, pi]
     return sc.yaw_k * err - sc.yaw_d * psi_dot
+
+
+def object_roll(axis: jax.Array, up: jax.Array, omega: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The handled object's roll about its own axis, from the vertical plane through that axis, and its rate.
+
+    axis: (3,) unit long axis of the object (Sigma_W; not vertical); up: (3,) unit vector of the
+    object perpendicular to it; omega: (3,) the object's angular velocity. Roll is positive about
+    +axis, 0 when `up` is as high as it can be.
+    """
+    z = jnp.zeros_like(axis).at[2].set(1.0)
+    n = z - (z @ axis) * axis
+    n = n / jnp.linalg.norm(n)
+    return jnp.arctan2(up @ jnp.cross(axis, n), up @ n), omega @ axis
+
+
+def roll_torque(r0: jax.Array, r: jax.Array, r_dot: jax.Array) -> jax.Array:
+    """The human's torque about the object's axis holding its roll at r0, N m."""
+    err = jnp.arctan2(jnp.sin(r0 - r), jnp.cos(r0 - r))  # wrapped to (-pi, pi]
+    return HUMAN_ROLL_K * err - HUMAN_ROLL_D * r_dot
 
 
 def weight_force(sc: Scenario) -> jax.Array:

@@ -45,6 +45,8 @@ class Indices(NamedTuple):
     hand_body: int  # the human's hand at the end-effector (its mass is the human model's)
     cp_site: int
     ee_site: int
+    roll_site: int  # joint 6 on link 5's axis (the human model's view of the object's posture)
+    top_site: int  # a point of link 5 above its axis
     wheel_geoms: tuple[int, int]
 
 
@@ -84,6 +86,9 @@ class Truth(NamedTuple):
     cp_vel: jax.Array  # (3,)
     ee_pos: jax.Array  # (3,) end-effector (handled point) in Sigma_W
     ee_vel: jax.Array  # (3,)
+    obj_axis: jax.Array  # (3,) unit: the handled object's long axis (link 5: joint 6 -> handled point), Sigma_W
+    obj_up: jax.Array  # (3,) unit: the object's own "up", perpendicular to obj_axis, Sigma_W
+    obj_omega: jax.Array  # (3,) the object's (link 5's) angular velocity, Sigma_W, rad/s
 
 
 def load_mj_model(path: str | pathlib.Path = MODEL_PATH) -> mujoco.MjModel:
@@ -124,6 +129,8 @@ def _indices(m: mujoco.MjModel) -> Indices:
         hand_body=obj(mujoco.mjtObj.mjOBJ_BODY, "hand"),
         cp_site=obj(mujoco.mjtObj.mjOBJ_SITE, "control_point"),
         ee_site=obj(mujoco.mjtObj.mjOBJ_SITE, "end_effector"),
+        roll_site=obj(mujoco.mjtObj.mjOBJ_SITE, "wrist_roll"),
+        top_site=obj(mujoco.mjtObj.mjOBJ_SITE, "object_top"),
         wheel_geoms=tuple(obj(mujoco.mjtObj.mjOBJ_GEOM, n) for n in WHEELS),
     )
 
@@ -228,6 +235,7 @@ def truth(robot: Robot, d: mjx.Data) -> Truth:
     cvel = jnp.asarray(d.cvel)
     com = jnp.asarray(d.subtree_com)[i.base_body]
     velocity = lambda body, p: cvel[body, 3:] + jnp.cross(cvel[body, :3], p - com)  # noqa: E731
+    unit = lambda v: v / jnp.linalg.norm(v)  # noqa: E731
     return Truth(
         base_pos=jnp.asarray(d.qpos)[i.root_qpos : i.root_qpos + 3],
         base_vel=qvel[i.root_qvel : i.root_qvel + 3],
@@ -235,6 +243,9 @@ def truth(robot: Robot, d: mjx.Data) -> Truth:
         cp_vel=velocity(i.cp_body, cp),
         ee_pos=ee,
         ee_vel=velocity(i.ee_body, ee),
+        obj_axis=unit(ee - site_xpos[i.roll_site]),
+        obj_up=unit(site_xpos[i.top_site] - ee),
+        obj_omega=cvel[i.ee_body, :3],
     )
 
 

@@ -82,7 +82,7 @@ def rest_qpos(robot: rb.Robot) -> Any:
 def make_rollout(
     robot: rb.Robot, n_steps: int, decimation: int = DECIMATION, *, engine: str | E.Engine = "mjx",
     fall_pitch: float = FALL_PITCH, controller: ctl.Controller | None = None, checkpoint: bool = False,
-    truncate_every: int | None = None,
+    truncate_every: int | None = None, hold_roll: bool = True,
 ) -> Callable[..., Trace]:
     """A pure rollout(params, scenario, state0=None) -> Trace of n_steps simulation steps.
 
@@ -97,6 +97,9 @@ def make_rollout(
         that memory grows with the number of segments, not with every step.
       truncate_every: if set, stop gradients through the state every this many segments
         (truncated backpropagation for long horizons).
+      hold_roll: the human's grip holds the object's roll as well as its direction
+        (human.roll_torque); False is the earlier human, which let the object spin about link 5
+        (kept to measure the difference: python -m twmm_jax.human_grip).
     """
     if n_steps <= 0 or decimation <= 0 or n_steps % decimation:
         raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
@@ -116,6 +119,7 @@ def make_rollout(
         t0 = rb.truth(robot, phys)
         origin = t0.ee_pos[:2]
         psi0, _ = human.object_yaw(t0.cp_pos, t0.ee_pos, t0.cp_vel, t0.ee_vel)
+        roll0, _ = human.object_roll(t0.obj_axis, t0.obj_up, t0.obj_omega)
         weight = human.weight_force(sc)
         carry = _Carry(
             phys=phys, ctrl_state=controller.init(params, s0, to_robot_frame(s0.phi, weight)), obj_vel=t0.ee_vel,
@@ -129,7 +133,9 @@ def make_rollout(
             f_hum, f_hand = human.human_force(sc, c.phys.time, origin, tr.ee_pos[:2], tr.ee_vel[:2], c.obj_acc[:2], gravity)
             psi, psi_dot = human.object_yaw(tr.cp_pos, tr.ee_pos, tr.cp_vel, tr.ee_vel)
             yaw = human.yaw_torque(sc, psi0, psi, psi_dot)
-            wrench = jnp.concatenate([f_hand + weight, jnp.stack([0.0 * yaw, 0.0 * yaw, yaw])])
+            roll = human.roll_torque(roll0, *human.object_roll(tr.obj_axis, tr.obj_up, tr.obj_omega))
+            torque = jnp.stack([0.0 * yaw, 0.0 * yaw, yaw]) + (roll if hold_roll else 0.0 * roll) * tr.obj_axis
+            wrench = jnp.concatenate([f_hand + weight, torque])
             phys_next = eng.step(model, c.phys, torques, wrench, ~c.fallen)
             s_next = rb.sense(robot, phys_next)
             tr_next = rb.truth(robot, phys_next)

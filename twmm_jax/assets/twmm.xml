@@ -97,6 +97,10 @@
                 <joint name="q6" type="hinge" axis="1 0 0" damping="0.05"/>
                 <geom name="link5" class="arm_link" fromto="0 0 0 0.1 0 0" mass="0.5" rgba="0.8 0.6 0.3 1"/>
                 <site name="end_effector" pos="0.1 0 0" size="0.02" rgba="0.2 1 0.2 1"/>
+                <!-- markers of the object's posture for the human model (its roll about link 5's
+                     axis): joint 6 on the axis, and a point above the axis; no mass, no physics -->
+                <site name="wrist_roll" pos="0 0 0" size="0.005" group="4"/>
+                <site name="object_top" pos="0.1 0 0.05" size="0.005" group="4"/>
                 <!-- the human's hand on the handled object: a point mass at the end-effector whose
                      mass the human model sets per scenario (its M of eq. 39); not part of the robot -->
                 <body name="hand" pos="0.1 0 0">
