@@ -23,7 +23,7 @@ def test_defaults_resolve_for_cpu_and_gpu():
     # both run CMA-ES: a CPU on the C engine over 20 s, a GPU on MJX (auto) over the whole task with a
     # population of 256 (16 scenarios: 6 generations)
     cpu, gpu = C.defaults(False)["tune"], C.defaults(True)["tune"]
-    assert cpu["method"] == gpu["method"] == "cmaes" and cpu["horizon"] == 20.0 and gpu["horizon"] == 0.0
+    assert cpu["method"] == gpu["method"] == "cmaes" and cpu["horizon"] == gpu["horizon"] == 0.0
     gpu_cfg = C.resolve(C.defaults(True))
     n_sc = len(gpu_cfg["scenarios"]["names"]) + gpu_cfg["scenarios"]["n_random"]
     assert M.iterations_for("cmaes", gpu, len(C.DEFAULT_PARAMS), n_sc) == 6 and gpu["popsize"] == 256

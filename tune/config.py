@@ -84,11 +84,12 @@ TUNE_DEFAULTS: dict[str, Any] = {
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
 PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
-# What a 2-core CPU finishes in 15 minutes, compilation and evaluation included: CMA-ES on MuJoCo's
-# C engine over the first 20 s of the paper's scenario (the walk, the stop and 15 s of the
-# reconfiguration) with two randomised partners; judged by tune.evaluate on the whole scenario.
-# MJX's gradient on this CPU runs at ~1 % of the C engine's speed (README, "Tuning").
-CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 20.0, "precision": "float64", "budget": 324, "start_spread": 0.5},
+# The CPU's size: CMA-ES on MuJoCo's C engine over the paper's whole scenario with two randomised
+# partners, 9 generations of 12; judged by tune.evaluate on the whole scenario and held-out sets.
+# The whole scenario, not its first 20 s: gains tuned on 20 s fell after them (at 26.9 s on the
+# paper's scenario; README, "The CPU default"). MJX's gradient on this CPU runs at ~1 % of the C
+# engine's speed (README, "Tuning").
+CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 324, "start_spread": 0.5},
             "scenarios": {"names": ["paper"], "n_random": 2, **PARTNERS},
             "evaluate": {"n_random": 2}}
 # A GPU takes the full size: CMA-ES on MJX over the paper's whole scenario and 15 partners, 256
