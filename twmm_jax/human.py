@@ -13,10 +13,11 @@ configuration control of eq. (34) turns the platform for ever. The paper gives n
 K_yaw = 10 N m/rad and D_yaw = 1 N m s/rad (a firm grip on a handle) are this project's choice.
 The grip also holds the object's roll about its own axis (link 5's, which joint 6 turns: the
 paper's "posture of the handled object") at its start: tau = K_roll (r_0 - r) - D_roll r' about
-that axis (HUMAN_ROLL_K, _D: a wrist's stiffness, critically damped on link 5). Without it the vertical torque above has a component along a tilted link 5 that nothing but
-joint 6's bearing friction resists, and the object spins in the human's hand during the hold (at
-about 8 rad/s with the working gains by 30 s into the paper's scenario) until the arm's loop goes
-unstable (`python -m twmm_jax.human_grip` measures both readings).
+that axis (HUMAN_ROLL_K, _D: a wrist's stiffness, critically damped on link 5). Without it the
+vertical torque above has a component along a tilted link 5 that nothing but joint 6's bearing
+friction resists, and the object spins in the human's hand during the hold (at about 9 rad/s with
+the working gains by 30 s into the paper's scenario; tuned gains that let it spin faster went
+unstable late in the hold). `python -m twmm_jax.human_grip` measures both readings.
 """
 from __future__ import annotations
 

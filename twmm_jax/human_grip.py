@@ -4,8 +4,8 @@ The paper's human "keeps the posture of the handling object" (Section III-B-3) a
 of it. This project's human holds the object's direction in the horizontal plane with a rotational
 impedance (human.yaw_torque). Read alone, that vertical torque has a component along link 5 when
 link 5 is tilted, and the only thing that resists it there is joint 6's bearing friction: the
-object spins in the human's hand. Read as a grip on the object's posture, the same impedance also
-holds its roll about link 5 (human.roll_torque). One row per (grip, gains) on the paper's whole
+object spins in the human's hand. Read as a grip on the object's posture, a second impedance
+also holds its roll about link 5 (human.roll_torque). One row per (grip, gains) on the paper's whole
 scenario in MuJoCo's C engine, float64: the object's spin (joint 6's turns and its largest rate
 over the scenario), the human's RMS and peak force, the balance deviation, a fall, V at the end
 over V while moving. Gains: Table IV's, the working paper gains and each best_params.json given.
