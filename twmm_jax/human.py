@@ -41,9 +41,9 @@ PAPER_HEADING = 0.1  # rad
 HUMAN_YAW_K = 10.0  # N m/rad: the human's hold on the object's direction (not in the paper)
 HUMAN_YAW_D = 1.0  # N m s/rad
 # the same grip on the object's roll about link 5's axis (not in the paper): a wrist's stiffness, and
-# about the critical damping of link 5's roll, 2 sqrt(K I) = 0.09 N m s/rad (I = 2.1e-4 kg m^2 its
-# inertia about its axis in the MJCF). The hold is an applied torque, explicit in the 1 ms step:
-# a damping past 2 I / dt = 0.42 N m s/rad would make it unstable.
+# about the critical damping 2 sqrt(K I) of link 5's roll (I: its axial inertia in the MJCF). The
+# hold is an applied torque, explicit in the model's step: a damping past 2 I / dt would make it
+# unstable (tests/test_human.py checks the bound against the loaded model).
 HUMAN_ROLL_K = 10.0  # N m/rad
 HUMAN_ROLL_D = 0.1  # N m s/rad
 

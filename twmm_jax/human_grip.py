@@ -30,6 +30,7 @@ def main(argv=None) -> int:
     precision.set_precision("float64")
     precision.enable_compilation_cache()
     import jax
+    import jax.numpy as jnp
     import numpy as np
     import pandas as pd
 
@@ -50,14 +51,14 @@ def main(argv=None) -> int:
     q6 = robot.idx.arm_qpos[5]
     rows = []
     for hold_roll in (False, True):
-        roll = sim.make_rollout(robot, n, engine="c", hold_roll=hold_roll)
+        rollout = sim.make_rollout(robot, n, engine="c", hold_roll=hold_roll)
 
         def run(p):
-            tr = roll(p, sc)
+            tr = rollout(p, sc)
             step = tr.t[1:] - tr.t[:-1]  # 0 once fallen (the state is frozen)
-            rate = (tr.qpos[1:, q6] - tr.qpos[:-1, q6]) / jax.numpy.where(step > 0, step, 1.0)
-            return cost.metrics(tr, robot.dt * sim.DECIMATION), (tr.qpos[-1, q6] - tr.qpos[0, q6]) / (2 * np.pi), \
-                jax.numpy.max(jax.numpy.abs(rate))
+            rate = (tr.qpos[1:, q6] - tr.qpos[:-1, q6]) / jnp.where(step > 0, step, 1.0)
+            turns = (tr.qpos[-1, q6] - tr.qpos[0, q6]) / (2 * np.pi)
+            return cost.metrics(tr, robot.dt * sim.DECIMATION), turns, jnp.max(jnp.abs(rate))
 
         m, turns, rate = jax.tree.map(np.asarray, jax.jit(jax.vmap(run))(P.stack(list(gains.values()))))
         for i, g in enumerate(gains):

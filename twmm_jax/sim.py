@@ -133,8 +133,10 @@ def make_rollout(
             f_hum, f_hand = human.human_force(sc, c.phys.time, origin, tr.ee_pos[:2], tr.ee_vel[:2], c.obj_acc[:2], gravity)
             psi, psi_dot = human.object_yaw(tr.cp_pos, tr.ee_pos, tr.cp_vel, tr.ee_vel)
             yaw = human.yaw_torque(sc, psi0, psi, psi_dot)
-            roll = human.roll_torque(roll0, *human.object_roll(tr.obj_axis, tr.obj_up, tr.obj_omega))
-            torque = jnp.stack([0.0 * yaw, 0.0 * yaw, yaw]) + (roll if hold_roll else 0.0 * roll) * tr.obj_axis
+            torque = jnp.stack([0.0 * yaw, 0.0 * yaw, yaw])
+            if hold_roll:
+                torque = torque + human.roll_torque(roll0, *human.object_roll(tr.obj_axis, tr.obj_up, tr.obj_omega)) \
+                    * tr.obj_axis
             wrench = jnp.concatenate([f_hand + weight, torque])
             phys_next = eng.step(model, c.phys, torques, wrench, ~c.fallen)
             s_next = rb.sense(robot, phys_next)
