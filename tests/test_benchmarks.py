@@ -5,7 +5,7 @@ import json
 import pandas as pd
 import pytest
 
-from benchmarks import grad_check, throughput
+from benchmarks import c_loop_split, grad_check, throughput
 
 
 @pytest.mark.slow
@@ -19,6 +19,14 @@ def test_throughput_runs_at_a_tiny_size(tmp_path):
     assert [r["mode"] for r in rows] == ["forward", "c-closed-loop", "c-stepper", "mjx-open-loop", "c-rollout"]
     assert all(r["batch"] == 2 and r["steps_per_s"] > 0 and r["horizon_steps"] == 50 for r in rows)
     assert pd.read_parquet(tmp_path / "t.parquet")["mode"].tolist() == [r["mode"] for r in rows]
+
+
+@pytest.mark.slow
+def test_c_loop_split_runs_at_a_tiny_size(capsys):
+    assert c_loop_split.main(["--batches", "2", "--steps", "10"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if "ms/step" in line]
+    assert [r.split(" batch")[0].strip() for r in rows] == [
+        "in-xla", "in-xla, physics stand-in", "stepper", "host loop", "host loop, two groups"]
 
 
 @pytest.mark.slow

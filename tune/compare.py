@@ -310,18 +310,18 @@ def format_table(df) -> str:
     lines += [f"judged in the {df.iloc[0].judge}; train loss = the training problem's (paper gains: "
              f"{df.iloc[0].paper_gains_train_loss:.3f}); RMS force change against the paper gains (upright)",
              f"{'method':<9}{'rollouts':>9}{'search s':>9}{'train loss':>11}{'(run)':>8}"
-             f"{'paper RMS':>14}{'peak N':>7}{'balance':>8}{'falls':>6}{'held out RMS':>18}{'falls':>6}"
+             f"{'paper RMS':>14}{'peak N':>7}{'balance':>9}{'falls':>6}{'held out RMS':>18}{'falls':>6}"
              f"{'partners RMS':>18}{'falls':>6}"]
     for r in df.itertuples():
         lines.append(
             f"{r.method:<9}{r.rollouts:>9}{r.search_s:>9.0f}{r.train_loss:>11.3f}{r.train_loss_run:>8.3f}"
-            f"{r.paper_vs_paper:>+14.0%}{r.paper_force_peak:>7.1f}{r.paper_balance_rms:>8.4f}{r.paper_falls:>6}"
-            f"{r.held_out_vs_paper:>+11.0%} ({r.held_out_vs_paper_upright:>+4.0%}){r.held_out_falls:>6}"
-            f"{r.partners_vs_paper:>+11.0%} ({r.partners_vs_paper_upright:>+4.0%}){r.partners_falls:>6}")
+            f"{r.paper_vs_paper:>+14.0%}{r.paper_force_peak:>7.1f}{r.paper_balance_rms:>9.4f}{int(r.paper_falls):>6}"
+            f"{r.held_out_vs_paper:>+11.0%} ({r.held_out_vs_paper_upright:>+4.0%}){int(r.held_out_falls):>6}"
+            f"{r.partners_vs_paper:>+11.0%} ({r.partners_vs_paper_upright:>+4.0%}){int(r.partners_falls):>6}")
     r = df.iloc[0]
     lines.append(f"{'paper gains':<9}{'':>9}{'':>9}{r.paper_gains_train_loss:>11.3f}{'':>8}{0:>+14.0%}"
-                 f"{r.paper_paper_force_peak:>7.1f}{r.paper_paper_balance_rms:>8.4f}{r.paper_paper_falls:>6}{0:>+11.0%}{'':>7}"
-                 f"{r.held_out_paper_falls:>6}{0:>+11.0%}{'':>7}{r.partners_paper_falls:>6}")
+                 f"{r.paper_paper_force_peak:>7.1f}{r.paper_paper_balance_rms:>9.4f}{int(r.paper_paper_falls):>6}{0:>+11.0%}{'':>7}"
+                 f"{int(r.held_out_paper_falls):>6}{0:>+11.0%}{'':>7}{int(r.partners_paper_falls):>6}")
     for r in df.itertuples():
         lines.append(f"{r.method}: searched on {r.devices}, {r.wall_s:.0f} s wall")
     return "\n".join(lines[len(stopped):] + lines[:len(stopped)])

@@ -1,0 +1,128 @@
+"""python -m benchmarks.c_loop_split: where a step of the C-engine closed loop goes, and what a
+host-driven loop would save (benchmarks/NOTES.md, 7).
+
+Rows, each in ms per step of the whole batch (the paper's scenario, float64, the working gains):
+- in-xla: the closed loop as the tuner runs it (sim.make_rollout(engine="c"): one jax.pure_callback
+  per step inside XLA's loop);
+- in-xla, physics stand-in: the same loop with the callback replaced by a pure-JAX update of
+  every state field (what the loop costs without the callback; not physics);
+- stepper: the callback's Python and mj_step alone (engine._Stepper), no JAX;
+- host loop: a prototype, not the rollout: one jitted, vmapped call per step (sensing, the
+  controller, the human's force, the stepper's packing) with the stepper between calls;
+  it leaves out the trace, the yaw and roll holds and the fall logic, so it is a lower bound;
+- host loop, two groups: the same with the batch in two halves, one half's call dispatched
+  (XLA runs it on its own thread) while the other half's physics steps on the host.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.c_loop_split", description=__doc__.splitlines()[0])
+    ap.add_argument("--batches", default="1,36", help="comma-separated batch sizes")
+    ap.add_argument("--steps", type=int, default=1000, help="steps timed per row, a multiple of 10 (after a warm-up call)")
+    args = ap.parse_args(argv)
+    from twmm_jax import sim
+
+    if args.steps <= 0 or args.steps % sim.DECIMATION:
+        ap.error(f"--steps must be a positive multiple of {sim.DECIMATION} (the trace's decimation), got {args.steps}")
+    command = "python -m benchmarks.c_loop_split " + " ".join(argv if argv is not None else sys.argv[1:])
+
+    from twmm_jax import precision
+
+    precision.set_precision("float64")
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from twmm_jax import engine as E
+    from twmm_jax import human
+    from twmm_jax import robot as rb
+    from twmm_jax.control import controller as ctl
+    from twmm_jax.control import params as P
+
+    robot = rb.load()
+    sc = human.scenario("paper")
+    eng = E.make(robot, "c")
+    controller = ctl.make(robot)
+    stepper = E._Stepper(robot, 1)
+    cuts = np.cumsum((0,) + stepper.sizes()[1])
+    phys0 = eng.rest(sim.rest_qpos(robot))
+    cs0 = controller.init(P.PAPER, rb.sense(robot, phys0))
+    gravity = robot.geometry.gravity
+    n = args.steps
+
+    def stand_in(model, s, ctrl, wrench, active=True):
+        u = 1e-9 * (ctrl.sum() + wrench.sum())
+        return s._replace(time=s.time + robot.dt, qpos=s.qpos + u, qvel=s.qvel + u, site_xpos=s.site_xpos + u,
+                          cvel=s.cvel + u, subtree_com=s.subtree_com + u)
+
+    def unpack(out):
+        part = [out[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
+        return E.CState(part[0][0], part[1], part[2], part[3], part[4].reshape(phys0.site_xpos.shape),
+                        part[5].reshape(phys0.cvel.shape), part[6].reshape(phys0.subtree_com.shape))
+
+    def host_step(params, cs, out):
+        phys = unpack(out)
+        s, tr = rb.sense(robot, phys), rb.truth(robot, phys)
+        tau, cs, _ = controller.step(params, cs, s)
+        _, f_hand = human.human_force(sc, phys.time, tr.ee_pos[:2], tr.ee_pos[:2], tr.ee_vel[:2],
+                                      jnp.zeros(2, tau.dtype), gravity)
+        packed = jnp.concatenate([phys.time[None], phys.qpos, phys.qvel, phys.qacc_warmstart, tau, f_hand,
+                                  jnp.zeros(3, tau.dtype), human.hand_mass(sc)[None], jnp.ones(1, tau.dtype)])
+        return cs, packed
+
+    step = jax.jit(jax.vmap(host_step))
+    out0 = np.concatenate([np.asarray(x).reshape(-1) for x in phys0])
+
+    def batch_of(b):
+        bt = lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x))  # noqa: E731
+        return jax.tree.map(bt, P.as_arrays(P.PAPER)), jax.tree.map(bt, cs0), np.tile(out0, (b, 1))
+
+    def per_step(fn) -> float:
+        fn()
+        t0 = time.perf_counter()
+        fn()
+        return (time.perf_counter() - t0) / n * 1e3
+
+    rows = []
+    for b in [int(x) for x in args.batches.split(",") if x]:
+        bt = lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x))  # noqa: E731
+        pb, scb = jax.tree.map(bt, P.as_arrays(P.PAPER)), jax.tree.map(bt, sc)
+        for name, engine in (("in-xla", eng), ("in-xla, physics stand-in", eng._replace(step=stand_in))):
+            roll = jax.jit(jax.vmap(sim.make_rollout(robot, n, engine=engine))).lower(pb, scb).compile()
+            rows.append((name, b, per_step(lambda: jax.block_until_ready(roll(pb, scb)))))
+        packed = np.asarray(step(*batch_of(b))[1])
+        rows.append(("stepper", b, per_step(lambda: [stepper(packed) for _ in range(n)])))
+
+        def host_loop():
+            params, cs, out = batch_of(b)
+            for _ in range(n):
+                cs, packed = step(params, cs, out)
+                out = stepper(np.asarray(packed))
+
+        rows.append(("host loop", b, per_step(host_loop)))
+        if b >= 2:
+            def two_groups():
+                (pa, ca, oa), (pb_, cb, ob) = batch_of(b // 2), batch_of(b - b // 2)
+                ca, ka = step(pa, ca, oa)
+                for _ in range(n):
+                    cb, kb = step(pb_, cb, ob)  # dispatched: runs while the other half's physics steps
+                    oa = stepper(np.asarray(ka))
+                    ca, ka = step(pa, ca, oa)
+                    ob = stepper(np.asarray(kb))
+
+            rows.append(("host loop, two groups", b, per_step(two_groups)))
+        for r in rows[-5 if b >= 2 else -4:]:
+            print(f"{r[0]:26s} batch {r[1]:4d}: {r[2]:7.3f} ms/step", flush=True)
+    import os
+
+    print(f"cpu: {os.cpu_count()} cores, float64, {n} steps of the paper's scenario a row; {command}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
