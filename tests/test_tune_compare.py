@@ -88,3 +88,26 @@ def test_a_stopped_run_is_reported_with_what_it_spent_not_judged(tmp_path):
     assert r["start_loss_run"] == pytest.approx(2.9) and r["devices"] == "1 x NVIDIA H100"
     assert "gradient: stopped after 2 of 9 iterations (12 rollouts, 200 s of search on 1 x NVIDIA H100)" in \
         CMP.format_table(df)
+
+
+def test_the_table_keeps_its_columns_beside_a_stopped_run():
+    """A stopped row's missing columns turn the finished rows' counts into floats, and a fallen
+    run's balance can pass 100 rad: neither may shift the printed columns."""
+    import pandas as pd
+
+    cols = {"method": "cmaes", "status": "finished", "rollouts": 24, "search_s": 10.0, "devices": "1 x cpu",
+            "wall_s": 12.0, "train_loss": 1.5, "train_loss_run": 1.5, "paper_gains_train_loss": 2.9,
+            "judge": "c engine, float64"}
+    for grp in CMP.JUDGED:
+        cols.update({f"{grp}_vs_paper": -0.3, f"{grp}_vs_paper_upright": -0.3, f"{grp}_falls": 0,
+                     f"{grp}_paper_falls": 1, f"{grp}_force_peak": 12.0, f"{grp}_paper_force_peak": 23.0,
+                     f"{grp}_balance_rms": 0.006, f"{grp}_paper_balance_rms": 0.0055})
+    fallen = {**cols, "method": "random", "paper_falls": 1, "paper_balance_rms": 511.2234}
+    stopped = {"method": "gradient", "status": "stopped after 3 of 9 iterations", "rollouts": 108,
+               "search_s": 461.0, "devices": "1 x H100", "train_loss_run": 2.27, "start_loss_run": 2.74}
+    lines = CMP.format_table(pd.DataFrame([cols, fallen, stopped])).splitlines()
+    header, cmaes, random = lines[1], lines[2], lines[3]
+    assert "0.0 " not in cmaes and " 511.2234     1 " in random
+    for row in (cmaes, random):  # every falls count ends where its header does
+        ends = [i + len("falls") for i in range(len(header)) if header.startswith("falls", i)]
+        assert len(ends) == 3 and all(row[e - 1].isdigit() for e in ends)
