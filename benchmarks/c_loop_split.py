@@ -12,6 +12,8 @@ Rows, each in ms per step of the whole batch (the paper's scenario, float64, the
   it leaves out the trace, the yaw and roll holds and the fall logic, so it is a lower bound;
 - host loop, two groups: the same with the batch in two halves, one half's call dispatched
   (XLA runs it on its own thread) while the other half's physics steps on the host.
+With --parts, the controller's step and its parts alone (each vmapped in a scan over the batch,
+at the rest pose moved a little each step): what its XLA:CPU work is made of.
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.c_loop_split", description=__doc__.splitlines()[0])
     ap.add_argument("--batches", default="1,36", help="comma-separated batch sizes")
     ap.add_argument("--steps", type=int, default=1000, help="steps timed per row, a multiple of 10 (after a warm-up call)")
+    ap.add_argument("--parts", action="store_true", help="also time the controller's step and its parts alone")
     args = ap.parse_args(argv)
     from twmm_jax import sim
 
@@ -118,10 +121,52 @@ def main(argv=None) -> int:
             rows.append(("host loop, two groups", b, per_step(two_groups)))
         for r in rows[-5 if b >= 2 else -4:]:
             print(f"{r[0]:26s} batch {r[1]:4d}: {r[2]:7.3f} ms/step", flush=True)
+    if args.parts:
+        for b in [int(x) for x in args.batches.split(",") if x]:
+            for name, ms in _controller_parts(robot, controller, cs0, rb.sense(robot, phys0), b, n):
+                print(f"{name:26s} batch {b:4d}: {ms:7.3f} ms/step", flush=True)
     import os
 
     print(f"cpu: {os.cpu_count()} cores, float64, {n} steps of the paper's scenario a row; {command}")
     return 0
+
+
+def _controller_parts(robot, controller, cs0, s0, batch: int, n: int):
+    """(name, ms a step) of the controller's step and of its parts, each alone in a scan."""
+    import jax
+    import jax.numpy as jnp
+
+    from twmm_jax import kinematics as K
+    from twmm_jax.control import arm, base
+    from twmm_jax.control import controller as ctl
+    from twmm_jax.control import params as P
+
+    g = robot.geometry
+    q, qd, _ = ctl._rates(s0)
+    ones = lambda k: jnp.ones(k, q.dtype)  # noqa: E731
+    parts = {
+        "controller step": lambda p, q, qd: controller.step(p, cs0, s0._replace(q0=q[0], q=q[1:], q_dot=qd[1:]))[0],
+        "  base references": lambda p, q, qd: base.reference(g, p, q, qd, qd[:2], qd[0], ones(4), ones(3),
+                                                             qd[1:5]).wheel_qdd_ref,
+        "  nominal inertia": lambda p, q, qd: ctl.nominal_inertia(g, q),
+        "  RTOB dT/dq": lambda p, q, qd: K.kinetic_q_gradient(g, q, jnp.concatenate([qd[:2], qd])),
+        "  chain mass matrix": lambda p, q, qd: K.chain_mass_matrix(g, q),
+        "  arm references": lambda p, q, qd: arm.reference(g, p, q, qd, ones(3), 0.0 * ones(3)).qdd_ref,
+        "  gravity torques": lambda p, q, qd: K.gravity_torques(g, q),
+    }
+    bt = lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x))  # noqa: E731
+    pb, qb, qdb = jax.tree.map(bt, P.as_arrays(P.PAPER)), bt(q), bt(qd)
+    for name, f in parts.items():
+        def loop(p, q, qd, f=f):
+            def body(acc, i):  # the pose moves each step, so that nothing is hoisted out of the loop
+                return acc + jax.vmap(f)(p, q + 1e-6 * i, qd).sum(), None
+            return jax.lax.scan(body, jnp.zeros((), q.dtype), jnp.arange(n, dtype=q.dtype))[0]
+
+        compiled = jax.jit(loop).lower(pb, qb, qdb).compile()
+        jax.block_until_ready(compiled(pb, qb, qdb))
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(pb, qb, qdb))
+        yield name, (time.perf_counter() - t0) / n * 1e3
 
 
 if __name__ == "__main__":

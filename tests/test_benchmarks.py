@@ -23,10 +23,11 @@ def test_throughput_runs_at_a_tiny_size(tmp_path):
 
 @pytest.mark.slow
 def test_c_loop_split_runs_at_a_tiny_size(capsys):
-    assert c_loop_split.main(["--batches", "2", "--steps", "10"]) == 0
+    assert c_loop_split.main(["--batches", "2", "--steps", "10", "--parts"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if "ms/step" in line]
     assert [r.split(" batch")[0].strip() for r in rows] == [
-        "in-xla", "in-xla, physics stand-in", "stepper", "host loop", "host loop, two groups"]
+        "in-xla", "in-xla, physics stand-in", "stepper", "host loop", "host loop, two groups", "controller step",
+        "base references", "nominal inertia", "RTOB dT/dq", "chain mass matrix", "arm references", "gravity torques"]
 
 
 @pytest.mark.slow
