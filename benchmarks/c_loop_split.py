@@ -52,7 +52,6 @@ def main(argv=None) -> int:
     eng = E.make(robot, "c")
     controller = ctl.make(robot)
     stepper = E._Stepper(robot, 1)
-    cuts = np.cumsum((0,) + stepper.sizes()[1])
     phys0 = eng.rest(sim.rest_qpos(robot))
     cs0 = controller.init(P.PAPER, rb.sense(robot, phys0))
     gravity = robot.geometry.gravity
@@ -63,27 +62,23 @@ def main(argv=None) -> int:
         return s._replace(time=s.time + robot.dt, qpos=s.qpos + u, qvel=s.qvel + u, site_xpos=s.site_xpos + u,
                           cvel=s.cvel + u, subtree_com=s.subtree_com + u)
 
-    def unpack(out):
-        part = [out[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
-        return E.CState(part[0][0], part[1], part[2], part[3], part[4].reshape(phys0.site_xpos.shape),
-                        part[5].reshape(phys0.cvel.shape), part[6].reshape(phys0.subtree_com.shape))
-
     def host_step(params, cs, out):
-        phys = unpack(out)
+        phys = E.c_unpack(out, phys0)
         s, tr = rb.sense(robot, phys), rb.truth(robot, phys)
         tau, cs, _ = controller.step(params, cs, s)
         _, f_hand = human.human_force(sc, phys.time, tr.ee_pos[:2], tr.ee_pos[:2], tr.ee_vel[:2],
                                       jnp.zeros(2, tau.dtype), gravity)
-        packed = jnp.concatenate([phys.time[None], phys.qpos, phys.qvel, phys.qacc_warmstart, tau, f_hand,
-                                  jnp.zeros(3, tau.dtype), human.hand_mass(sc)[None], jnp.ones(1, tau.dtype)])
-        return cs, packed
+        wrench = jnp.concatenate([f_hand, jnp.zeros(3, tau.dtype)])
+        return cs, E.c_pack(phys, tau, wrench, human.hand_mass(sc))
 
     step = jax.jit(jax.vmap(host_step))
     out0 = np.concatenate([np.asarray(x).reshape(-1) for x in phys0])
 
+    def batched(tree, b):
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), tree)
+
     def batch_of(b):
-        bt = lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x))  # noqa: E731
-        return jax.tree.map(bt, P.as_arrays(P.PAPER)), jax.tree.map(bt, cs0), np.tile(out0, (b, 1))
+        return batched(P.as_arrays(P.PAPER), b), batched(cs0, b), np.tile(out0, (b, 1))
 
     def per_step(fn) -> float:
         fn()
@@ -91,15 +86,16 @@ def main(argv=None) -> int:
         fn()
         return (time.perf_counter() - t0) / n * 1e3
 
-    rows = []
+    def report(name, b, ms):
+        print(f"{name:26s} batch {b:4d}: {ms:7.3f} ms/step", flush=True)
+
     for b in [int(x) for x in args.batches.split(",") if x]:
-        bt = lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x))  # noqa: E731
-        pb, scb = jax.tree.map(bt, P.as_arrays(P.PAPER)), jax.tree.map(bt, sc)
+        pb, scb = batched(P.as_arrays(P.PAPER), b), batched(sc, b)
         for name, engine in (("in-xla", eng), ("in-xla, physics stand-in", eng._replace(step=stand_in))):
             roll = jax.jit(jax.vmap(sim.make_rollout(robot, n, engine=engine))).lower(pb, scb).compile()
-            rows.append((name, b, per_step(lambda: jax.block_until_ready(roll(pb, scb)))))
+            report(name, b, per_step(lambda: jax.block_until_ready(roll(pb, scb))))
         packed = np.asarray(step(*batch_of(b))[1])
-        rows.append(("stepper", b, per_step(lambda: [stepper(packed) for _ in range(n)])))
+        report("stepper", b, per_step(lambda: [stepper(packed) for _ in range(n)]))
 
         def host_loop():
             params, cs, out = batch_of(b)
@@ -107,7 +103,7 @@ def main(argv=None) -> int:
                 cs, packed = step(params, cs, out)
                 out = stepper(np.asarray(packed))
 
-        rows.append(("host loop", b, per_step(host_loop)))
+        report("host loop", b, per_step(host_loop))
         if b >= 2:
             def two_groups():
                 (pa, ca, oa), (pb_, cb, ob) = batch_of(b // 2), batch_of(b - b // 2)
@@ -118,13 +114,11 @@ def main(argv=None) -> int:
                     ca, ka = step(pa, ca, oa)
                     ob = stepper(np.asarray(kb))
 
-            rows.append(("host loop, two groups", b, per_step(two_groups)))
-        for r in rows[-5 if b >= 2 else -4:]:
-            print(f"{r[0]:26s} batch {r[1]:4d}: {r[2]:7.3f} ms/step", flush=True)
+            report("host loop, two groups", b, per_step(two_groups))
     if args.parts:
         for b in [int(x) for x in args.batches.split(",") if x]:
             for name, ms in _controller_parts(robot, controller, cs0, rb.sense(robot, phys0), b, n):
-                print(f"{name:26s} batch {b:4d}: {ms:7.3f} ms/step", flush=True)
+                report(name, b, ms)
     import os
 
     print(f"cpu: {os.cpu_count()} cores, float64, {n} steps of the paper's scenario a row; {command}")

@@ -202,6 +202,20 @@ def _c_state_arrays(d: mujoco.MjData) -> tuple:
             np.array(d.cvel), np.array(d.subtree_com))
 
 
+def c_pack(s: CState, ctrl: jax.Array, wrench: jax.Array, hand_mass: jax.Array, active=True) -> jax.Array:
+    """The stepper's input row [time, qpos, qvel, warm start, ctrl, hand wrench, hand mass, active] of a state."""
+    dt = s.qpos.dtype
+    return jnp.concatenate([s.time[None], s.qpos, s.qvel, s.qacc_warmstart, ctrl.astype(dt), wrench.astype(dt),
+                            jnp.asarray(hand_mass, dt)[None], jnp.asarray(active, dt)[None]])
+
+
+def c_unpack(out: jax.Array, like: CState) -> CState:
+    """The CState of a stepper's output row; `like` gives the fields' shapes."""
+    widths = [int(np.prod(np.shape(f), dtype=int)) for f in like]
+    cuts = np.cumsum([0] + widths)
+    return CState(*[out[a:b].reshape(np.shape(f)) for f, a, b in zip(like, cuts[:-1], cuts[1:])])
+
+
 def _c_engine(robot: rb.Robot, threads: int | None) -> Engine:
     stepper = _Stepper(robot, threads or 1)
 
@@ -229,20 +243,15 @@ def _c_engine(robot: rb.Robot, threads: int | None) -> Engine:
         result = tuple(jax.ShapeDtypeStruct(s, qpos.dtype) for s in shapes)
         return CState(*jax.pure_callback(forward, result, qpos, qvel, vmap_method="broadcast_all"))
 
-    w_in, w_out = stepper.sizes()
-    n_out = sum(w_out)
-    cuts = np.cumsum((0,) + w_out)
+    n_out = sum(stepper.sizes()[1])
 
     def step(hand_mass: jax.Array, s: CState, ctrl: jax.Array, wrench: jax.Array, active=True) -> CState:
-        dt = s.qpos.dtype
-        packed = jnp.concatenate([s.time[None], s.qpos, s.qvel, s.qacc_warmstart, ctrl.astype(dt), wrench.astype(dt),
-                                  jnp.asarray(hand_mass, dt)[None], jnp.asarray(active, dt)[None]])
-        out = jax.pure_callback(stepper, jax.ShapeDtypeStruct((n_out,), dt), packed, vmap_method="broadcast_all")
-        part = [out[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
-        return CState(part[0][0], part[1], part[2], part[3], part[4].reshape(s.site_xpos.shape),
-                      part[5].reshape(s.cvel.shape), part[6].reshape(s.subtree_com.shape))
+        packed = c_pack(s, ctrl, wrench, hand_mass, active)
+        out = jax.pure_callback(stepper, jax.ShapeDtypeStruct((n_out,), s.qpos.dtype), packed,
+                                vmap_method="broadcast_all")
+        return c_unpack(out, s)
 
     return Engine("c", rest, human.hand_mass, step, False)
 
 
-__all__ = ["CState", "ENGINES", "Engine", "default_name", "make"]
+__all__ = ["CState", "ENGINES", "Engine", "c_pack", "c_unpack", "default_name", "make"]
