@@ -72,3 +72,19 @@ def test_gradient_through_the_c_engine_is_refused(robot):
 def test_unknown_engine_is_an_error(robot):
     with pytest.raises(ValueError, match="unknown engine 'warp'; known: mjx, c"):
         E.make(robot, "warp")
+
+
+def test_two_rollouts_at_once_each_step_their_own_data(c_rollout, scenario):
+    """The C engine's stepper is shared by every execution of a rollout: two threads running it at
+    once (XLA:CPU runs them side by side) each get what the rollout gives alone (one MjData shared
+    between them crashed the process)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    sets = [P.as_arrays(P.PAPER), P.as_arrays(P.PAPER._replace(wheel_kp=P.PAPER.wheel_kp * 1.5))]
+    alone = [jax.tree.map(np.asarray, c_rollout(p, scenario)) for p in sets]
+    with ThreadPoolExecutor(2) as pool:
+        both = list(pool.map(lambda p: jax.tree.map(np.asarray, jax.block_until_ready(c_rollout(p, scenario))), sets))
+    assert not np.allclose(alone[0].q0, alone[1].q0)  # two different rollouts
+    for a, b in zip(alone, both):
+        for name in sim.Trace._fields:
+            np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)

@@ -23,6 +23,7 @@ compilation (every mistake a one-line ValueError naming the key or value).
     gradient_mode = "reverse"    # reverse | forward (the gradient always runs on MJX)
     truncate_every = 0           # stop gradients through the state every N trace rows (0: never)
     deterministic = false        # XLA's deterministic GPU kernels: the same run gives the same bits (cost: README)
+    streams = 1                  # cmaes / random on a CPU: processes a generation's rollouts run in at once
 
     [bounds]                     # per tuned parameter, [low, high] (default: DEFAULT_BOUNDS)
     wheel_kp = [90.0, 9000.0]
@@ -79,7 +80,7 @@ TUNE_DEFAULTS: dict[str, Any] = {
     "learning_rate": 0.05, "schedule": "cosine", "clip_norm": 1.0, "iterations": 40, "starts": 8,
     "start_spread": 0.3, "seed": 0, "horizon": 0.0, "figure_horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0, "popsize": 0,
     "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
-    "deterministic": False,
+    "deterministic": False, "streams": 1,
 }
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
@@ -160,7 +161,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     _number(t, "start_spread", positive=False)
     _number(t, "horizon", positive=False)
     _number(t, "figure_horizon", positive=False)
-    for key in ("iterations", "starts", "checkpoint_every"):
+    for key in ("iterations", "starts", "checkpoint_every", "streams"):
         if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 1:
             raise ValueError(f"tune.{key} must be a positive integer, got {t[key]!r}")
     if not isinstance(t["deterministic"], bool):

@@ -62,7 +62,7 @@ def step_fn(problem: Problem, opt: optax.GradientTransformation):
 class Gradient:
     """optax over a population of starts; one jitted, vmapped step (loss, aux, gradient, update)."""
 
-    def __init__(self, problem: Problem, t: dict[str, Any], sharding=None):
+    def __init__(self, problem: Problem, t: dict[str, Any], sharding=None, cfg: dict[str, Any] | None = None):
         self.opt = make_optimizer(t)
         self.t = t
         self.sharding = sharding
@@ -87,22 +87,44 @@ class Gradient:
 
 
 class _BlackBox:
-    """Shared by the baselines: a jitted, vmapped forward loss over a fixed-size candidate batch."""
+    """Shared by the baselines: a jitted, vmapped forward loss over a fixed-size candidate batch,
+    on a CPU optionally in `tune.streams` processes at once (twmm_jax.streams)."""
 
-    def __init__(self, problem: Problem, t: dict[str, Any], sharding=None):
+    def __init__(self, problem: Problem, t: dict[str, Any], sharding=None, cfg: dict[str, Any] | None = None):
         self.problem = problem
         self.t = t
         self.sharding = sharding
         self.lam = population_size(self.name, t, problem.z0.size)
-        self.fwd = jax.jit(jax.vmap(lambda z, sc: _loss_and_aux(problem, z, sc), in_axes=(0, None)))
+        self.streams = t["streams"]
+        if self.streams > 1:  # each stream a process of its own (on this project's 2-vCPU machine, no gain: NOTES 8)
+            from twmm_jax import streams as ST
+
+            if jax.default_backend() != "cpu":
+                raise ValueError(f"tune.streams = {self.streams} runs forward rollouts in several processes on a CPU; "
+                                 f"this run is on {jax.default_backend()}: leave it 1")
+            if cfg is None:
+                raise ValueError("forward rollouts in several streams need the run's configuration (cfg=)")
+            self.fwd = ST.Streams(forward_recipe, (cfg,), self.streams)
+        else:
+            fwd = jax.jit(jax.vmap(lambda z, sc: _loss_and_aux(problem, z, sc), in_axes=(0, None)))
+            self.fwd = lambda z, sc: jax.device_get(fwd(z, sc))
 
     def evaluate(self, z: np.ndarray):
         zj = jnp.asarray(z, jnp.result_type(float))
         if self.sharding is not None:
             zj = jax.device_put(zj, self.sharding)
-        loss, aux = jax.device_get(self.fwd(zj, self.problem.scenarios.scenarios))
+        loss, aux = self.fwd(zj, self.problem.scenarios.scenarios)
         finite = np.isfinite(loss)
         return loss, aux, np.full(z.shape[0], np.nan), finite
+
+
+def forward_recipe(cfg: dict[str, Any]):
+    """The black-box methods' forward (z batch, scenarios) -> (loss, aux) of a resolved
+    configuration, built anew (in each of twmm_jax.streams' processes)."""
+    from twmm_jax import robot as rb
+
+    problem = PR.build(cfg, rb.load())
+    return jax.jit(jax.vmap(lambda z, sc: _loss_and_aux(problem, z, sc), in_axes=(0, None)))
 
 
 def _loss_and_aux(problem: Problem, z: jax.Array, scenarios: human.Scenario):
@@ -165,4 +187,5 @@ def rows(method: str, iteration: int, problem: Problem, z, loss, aux, gnorm, fin
     return out
 
 
-__all__ = ["CMAES", "Gradient", "METHODS", "Random", "iterations_for", "make_optimizer", "population_size", "rows"]
+__all__ = ["CMAES", "Gradient", "METHODS", "Random", "forward_recipe", "iterations_for", "make_optimizer",
+           "population_size", "rows"]

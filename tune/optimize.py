@@ -186,7 +186,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     d, n_sc = len(problem.names), problem.scenarios.size
     lam = M.population_size(method, t, d)
     sharding = D.batch_sharding(D.batch_mesh(devs)) if len(devs) > 1 and lam % len(devs) == 0 else None
-    opt = M.METHODS[method](problem, t, sharding)
+    opt = M.METHODS[method](problem, t, sharding, cfg)
     total = M.iterations_for(method, t, d, n_sc)
     engine = "mjx (gradient)" if method == "gradient" else f"{problem.engine} engine"
     print(f"tune.optimize: {method} over {d} parameters, {lam} candidates x {n_sc} scenarios x {problem.n_steps} steps, "

@@ -26,6 +26,7 @@ float32 between steps, as MJX's own float32 state is.
 from __future__ import annotations
 
 import copy
+import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, NamedTuple
@@ -104,7 +105,12 @@ def _mjx_engine(robot: rb.Robot) -> Engine:
 
 
 class _Stepper:
-    """Steps a batch of C-engine states: one MjModel and MjData per worker thread."""
+    """Steps a batch of C-engine states: one MjModel and MjData per worker thread.
+
+    Re-entrant: each slice of a batch takes a free (MjModel, MjData) pair and gives it back, so
+    two executions of a rollout (two threads, or XLA running two at once) never share one; a pair
+    is added when every one is in use (sharing one crashed the process).
+    """
 
     def __init__(self, robot: rb.Robot, threads: int):
         self.hand = robot.idx.hand_body
@@ -122,6 +128,20 @@ class _Stepper:
         self._layout = (nset, nget, (nset, nset + 6), tuple(zip(cut[4:7], cut[5:8])))
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
+        self._free = queue.SimpleQueue()
+        for k in range(self.threads):
+            self._free.put(k)
+
+    def _acquire(self) -> int:
+        """The index of a free (MjModel, MjData) pair, made if none is free."""
+        try:
+            return self._free.get_nowait()
+        except queue.Empty:
+            with self._lock:
+                m = copy.deepcopy(self.models[0])
+                self.models.append(m)
+                self.datas.append(mujoco.MjData(m))
+                return len(self.models) - 1
 
     def pool(self) -> ThreadPoolExecutor:
         with self._lock:
@@ -129,16 +149,23 @@ class _Stepper:
                 self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="twmm-c-engine")
             return self._pool
 
-    def _run(self, k: int, lo: int, hi: int, flat: np.ndarray, result: np.ndarray, active: np.ndarray,
+    def _run(self, lo: int, hi: int, flat: np.ndarray, result: np.ndarray, active: np.ndarray,
              sane: np.ndarray) -> None:
-        """Step items lo..hi of the packed rows on worker k's MjModel and MjData.
+        """Step items lo..hi of the packed rows on a free MjModel and MjData.
 
         The packed input starts with [time, qpos, qvel, warm start, ctrl], which is mj_setState's
         layout for _SET, and the output with [time, qpos, qvel, warm start], mj_getState's for _GET:
         one call each way instead of a numpy copy per field (the per-item Python is what the
         callback's time goes on; the step itself releases the GIL).
         """
-        m, d = self.models[k], self.datas[k]
+        k = self._acquire()
+        try:
+            self._step_rows(self.models[k], self.datas[k], lo, hi, flat, result, active, sane)
+        finally:
+            self._free.put(k)
+
+    def _step_rows(self, m: mujoco.MjModel, d: mujoco.MjData, lo: int, hi: int, flat: np.ndarray,
+                   result: np.ndarray, active: np.ndarray, sane: np.ndarray) -> None:
         nset, nget, (force, mass), (site, cvel, com) = self._layout
         hand = self.hand
         body_mass, d_xfrc = m.body_mass, d.xfrc_applied
@@ -186,10 +213,10 @@ class _Stepper:
         result = np.empty((n, sum(self.sizes()[1])))
         workers = min(self.threads, n)
         if workers <= 1:
-            self._run(0, 0, n, flat, result, active, sane)
+            self._run(0, n, flat, result, active, sane)
         else:
             bounds = np.linspace(0, n, workers + 1).astype(int)
-            jobs = [self.pool().submit(self._run, k, bounds[k], bounds[k + 1], flat, result, active, sane)
+            jobs = [self.pool().submit(self._run, bounds[k], bounds[k + 1], flat, result, active, sane)
                     for k in range(workers)]
             for j in jobs:
                 j.result()
