@@ -68,6 +68,7 @@ def test_file_then_flags_override(tmp_path):
     (["--popsize", "-2"], "tune.popsize must be a non-negative integer"),
     (["--method", "cmaes", "--popsize", "1"], "tune.popsize must be at least 2 for cmaes"),
     (["--streams", "0"], "tune.streams must be a positive integer"),
+    (["--method", "gradient", "--streams", "2"], "tune.streams = 2 splits the forward rollouts of cmaes and random"),
 ])
 def test_bad_flag_is_a_one_line_error_before_compiling(tmp_path, capsys, argv, message):
     assert O.main([*argv, "--out", str(tmp_path / "run")]) == 2

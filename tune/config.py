@@ -169,6 +169,9 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     for key in ("seed", "budget", "popsize", "truncate_every"):
         if not isinstance(t[key], int) or t[key] < 0:
             raise ValueError(f"tune.{key} must be a non-negative integer, got {t[key]!r}")
+    if t["streams"] > 1 and t["method"] == "gradient":
+        raise ValueError(f"tune.streams = {t['streams']} splits the forward rollouts of cmaes and random; "
+                         f"the gradient method runs one process: leave it 1")
     if t["popsize"] == 1 and t["method"] == "cmaes":
         raise ValueError("tune.popsize must be at least 2 for cmaes (it ranks candidates), got 1")
     names = t["params"]

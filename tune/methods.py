@@ -96,7 +96,7 @@ class _BlackBox:
         self.sharding = sharding
         self.lam = population_size(self.name, t, problem.z0.size)
         self.streams = t["streams"]
-        if self.streams > 1:  # each stream a process of its own (on this project's 2-vCPU machine, no gain: NOTES 8)
+        if self.streams > 1:  # each stream a process of its own (0-11 % on the 2-vCPU machine: NOTES 8)
             from twmm_jax import streams as ST
 
             if jax.default_backend() != "cpu":
