@@ -116,7 +116,7 @@ def test_a_killed_parent_leaves_no_worker_behind():
         if not line:
             pytest.fail(f"the parent did not start its worker: {proc.communicate(timeout=60)[1][-2000:]}")
     worker = int(line.split()[1])
-    time.sleep(2.0)  # the worker has its part and sleeps in it
+    time.sleep(2.0)  # the worker has its part and sleeps in it (or is still starting: it watches from its start)
     assert _running(worker)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
