@@ -140,9 +140,10 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
     }
     cands = candidates(best)
     batch = P.stack(list(cands.values()))
-    # groups of about the same length share a batch (one compiled function each): fewer padded steps
+    # groups of about the same length share a batch (one compiled function each): fewer padded steps;
+    # with a horizon every rollout runs it, so all groups share one batch (one compilation)
     rows, per_scenario = [], []
-    for bucket in _buckets(sets):
+    for bucket in ([tuple(sets)] if horizon else _buckets(sets)):
         labels = [(grp, label) for grp in bucket for label in sets[grp].labels]
         items = [jax.tree.map(lambda a, i=i: a[i], sets[grp].scenarios) for grp in bucket for i in range(sets[grp].size)]
         own = [sets[grp].durations[i] for grp in bucket for i in range(sets[grp].size)]
