@@ -105,7 +105,7 @@ def _mjx_engine(robot: rb.Robot) -> Engine:
 
 
 class _Stepper:
-    """Steps a batch of C-engine states: one MjModel and MjData per worker thread.
+    """Steps a batch of C-engine states on a pool of (MjModel, MjData) pairs, one per worker thread.
 
     Re-entrant: each slice of a batch takes a free (MjModel, MjData) pair and gives it back, so
     two executions of a rollout (two threads, or XLA running two at once) never share one; a pair

@@ -31,6 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from twmm_jax import batch as B
+
 # JAX settings a worker copies from the process that starts it (precision and compilation cache)
 _COPIED = ("jax_enable_x64", "jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
            "jax_persistent_cache_min_entry_size_bytes")
@@ -84,14 +86,6 @@ def _leading(x) -> int:
     return sizes.pop()
 
 
-def _pad(x, size: int):
-    """Every leaf's leading axis padded to `size` by repeating its last row (numpy)."""
-    def grow(a):
-        a = np.asarray(a)
-        return a if a.shape[0] == size else np.concatenate([a, np.repeat(a[-1:], size - a.shape[0], axis=0)])
-    return jax.tree.map(grow, x)
-
-
 class Streams:
     """fn(x, *shared) over `streams` equal parts of x's leading axis, in this process and
     `streams - 1` workers at once (see the module docstring); numpy out."""
@@ -123,7 +117,7 @@ class Streams:
             return jax.device_get(self._fn(x, *shared))
         self._start(k - 1)
         size = -(-n // k)
-        padded = _pad(jax.device_get(x), size * k)
+        padded = jax.device_get(B.pad(x, size * k))
         parts = [jax.tree.map(lambda a, i=i: a[i * size:(i + 1) * size], padded) for i in range(k)]
         shared_np = jax.device_get(shared)
         for (_, conn), part in zip(self._workers, parts[1:]):
