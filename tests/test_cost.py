@@ -32,10 +32,12 @@ def test_metrics_match_numpy():
     assert float(m.force_rms) == pytest.approx(np.sqrt(np.mean(fh**2)))
     assert float(m.force_peak) == pytest.approx(fh.max())
     assert float(m.human_work) == pytest.approx(np.sum(np.abs(np.sum(a.f_hum * a.obj_vel, 1))) * DT)
-    dev = a.q0 - a.q0_cmd
+    up = ~a.fallen  # the balance metrics: the rows before the fall (the last 5 rows have fallen)
+    dev = (a.q0 - a.q0_cmd)[up]
+    assert up.sum() == len(up) - 5
     assert float(m.balance_rms) == pytest.approx(np.sqrt(np.mean(dev**2)))
     assert float(m.balance_max) == pytest.approx(np.abs(dev).max())
-    assert float(m.pitch_rate_rms) == pytest.approx(np.sqrt(np.mean(a.q0_dot**2)))
+    assert float(m.pitch_rate_rms) == pytest.approx(np.sqrt(np.mean(a.q0_dot[up] ** 2)))
     assert float(m.lean_max) == pytest.approx(np.abs(a.q0).max())
     assert float(m.lean_rms) == pytest.approx(np.sqrt(np.mean(a.q0**2)))
     assert float(m.fall_margin) == pytest.approx(sim.FALL_PITCH - np.abs(a.q0).max())
@@ -58,6 +60,28 @@ def test_a_statically_leaning_balanced_robot_scores_zero_deviation():
     assert float(m.balance_rms) == 0.0 and float(m.balance_max) == 0.0 and float(m.pitch_rate_rms) == 0.0
     assert float(m.lean_max) == pytest.approx(0.48)  # the lean is still reported
     assert float(cost.loss_terms(tr)["stability"]) == 0.0
+
+
+def test_a_fallen_rollouts_frozen_rows_leave_the_balance_terms_alone():
+    """After a fall the rollout repeats its frozen state (and the controller's q0_cmd, hundreds of
+    rad in one search's candidate): the balance metrics and the loss's stability term are those of
+    the rows before the fall, and the fall is the fall term's."""
+    n = 100
+    fallen = jnp.arange(n) >= 60
+    q0_cmd = jnp.where(fallen, 511.0, -0.5).at[:30].set(-0.6)  # 0.1 rad off balance for 30 of 60 upright rows
+    tr = _trace(n)._replace(q0=jnp.full(n, -0.5), q0_cmd=q0_cmd, q0_dot=jnp.where(fallen, 7.0, 0.2),
+                            fallen=fallen)
+    m = cost.metrics(tr, DT)
+    assert float(m.balance_rms) == pytest.approx(np.sqrt(0.01 * 30 / 60))
+    assert float(m.balance_max) == pytest.approx(0.1)
+    assert float(m.pitch_rate_rms) == pytest.approx(0.2)
+    assert float(m.fell) == 1.0
+    w = cost.LossWeights()
+    terms = cost.loss_terms(tr, w)
+    assert float(terms["stability"]) == pytest.approx(np.sqrt(0.005) / w.balance_scale + 0.2 / w.rate_scale)
+    assert float(terms["fall"]) >= 1.0  # the flag
+    everything_fallen = cost.metrics(tr._replace(fallen=jnp.ones(n, bool)), DT)  # a fall in the first row
+    assert float(everything_fallen.balance_rms) == 0.0 and float(everything_fallen.fell) == 1.0
 
 
 def test_stop_and_settling_times():

@@ -11,6 +11,11 @@ it is where the balance is. What a controls researcher calls stability is measur
 - pitch rate, q0': how hard the body is swinging;
 - fall margin, FALL_PITCH - max |q0|: how close it came to the fall condition.
 
+The balance deviation and the pitch rate are taken over the rows before a fall only (`_upright`):
+once fallen the rollout freezes its state and the controller's q0_cmd drifts (hundreds of rad in
+one search's fallen candidate), so those rows say nothing about how the robot balanced. A fall is
+counted and penalised by itself (`fell`, the loss's fall term).
+
 The lean (|q0| from upright) is still reported (lean_rms, lean_max).
 """
 from __future__ import annotations
@@ -32,9 +37,9 @@ class Metrics(NamedTuple):
     force_rms: jax.Array  # RMS |F_hum| (horizontal), N: the human's burden
     force_peak: jax.Array  # max |F_hum|, N
     human_work: jax.Array  # integral of |F_hum . v_obj| dt, J
-    balance_rms: jax.Array  # RMS (q0 - q0_cmd), rad: deviation from balance
-    balance_max: jax.Array  # max |q0 - q0_cmd|, rad
-    pitch_rate_rms: jax.Array  # RMS q0', rad/s
+    balance_rms: jax.Array  # RMS (q0 - q0_cmd) while upright (before a fall), rad: deviation from balance
+    balance_max: jax.Array  # max |q0 - q0_cmd| while upright, rad
+    pitch_rate_rms: jax.Array  # RMS q0' while upright, rad/s
     fall_margin: jax.Array  # FALL_PITCH - max |q0|, rad (<= 0 once fallen)
     lean_rms: jax.Array  # RMS |q0| from upright, rad (mostly the load's lean: reported, not a stability)
     lean_max: jax.Array  # max |q0|, rad
@@ -72,6 +77,7 @@ def metrics(trace: Trace, dt: float) -> Metrics:
     f_norm = _safe_sqrt(f_norm2)
     q0 = trace.q0
     dev = q0 - trace.q0_cmd
+    upright = _upright(trace)
     moving = trace.k > 0.0
     v_moving = jnp.max(jnp.where(moving, trace.manipulability, 0.0))
     lean_max = jnp.max(jnp.abs(q0))
@@ -79,9 +85,9 @@ def metrics(trace: Trace, dt: float) -> Metrics:
         force_rms=_safe_sqrt(jnp.mean(f_norm2)),
         force_peak=jnp.max(f_norm),
         human_work=jnp.sum(jnp.abs(jnp.sum(trace.f_hum * trace.obj_vel, axis=1))) * dt,
-        balance_rms=_safe_sqrt(jnp.mean(dev * dev)),
-        balance_max=jnp.max(jnp.abs(dev)),
-        pitch_rate_rms=_safe_sqrt(jnp.mean(trace.q0_dot**2)),
+        balance_rms=_safe_sqrt(_mean_over(dev * dev, upright)),
+        balance_max=jnp.max(jnp.where(upright, jnp.abs(dev), 0.0)),
+        pitch_rate_rms=_safe_sqrt(_mean_over(trace.q0_dot**2, upright)),
         fall_margin=FALL_PITCH - lean_max,
         lean_rms=_safe_sqrt(jnp.mean(q0 * q0)),
         lean_max=lean_max,
@@ -101,7 +107,7 @@ class LossWeights(NamedTuple):
 
     burden: float = 1.0  # on force_rms / force_scale
     peak: float = 0.5  # on a smooth maximum of |F_hum| / peak_scale (the spikes RMS hides)
-    stability: float = 1.0  # on RMS(q0 - q0_cmd) / balance_scale + RMS(q0') / rate_scale
+    stability: float = 1.0  # on RMS(q0 - q0_cmd) / balance_scale + RMS(q0') / rate_scale, while upright
     configuration: float = 1.0  # on a hinge past configuration_target of v_end / v_moving: reconfigure after the stop
     fall: float = 10.0  # on the smooth excess of |q0| over the fall margin, and the fall flag
     force_scale: float = 5.0  # N
@@ -125,8 +131,9 @@ def loss_terms(trace: Trace, weights: LossWeights = LossWeights()) -> dict[str, 
     burden = _safe_sqrt(jnp.mean(f2)) / weights.force_scale
     peak = _smooth_max(_safe_sqrt(f2), 1.0 / weights.peak_softness) / weights.peak_scale
     dev = trace.q0 - trace.q0_cmd
-    stability = (_safe_sqrt(jnp.mean(dev * dev)) / weights.balance_scale
-                 + _safe_sqrt(jnp.mean(trace.q0_dot**2)) / weights.rate_scale)
+    upright = _upright(trace)  # as metrics: a fallen rollout's frozen rows are the fall term's
+    stability = (_safe_sqrt(_mean_over(dev * dev, upright)) / weights.balance_scale
+                 + _safe_sqrt(_mean_over(trace.q0_dot**2, upright)) / weights.rate_scale)
     ratio = trace.manipulability[-1] / _moving_v(trace, weights.v_power)
     configuration = jax.nn.softplus((ratio - weights.configuration_target) / weights.configuration_softness)
     excess = jax.nn.softplus((jnp.abs(trace.q0) - weights.fall_margin) / weights.fall_softness)
@@ -156,6 +163,17 @@ def _moving_v(trace: Trace, power: float) -> jax.Array:
     mean = jnp.sum(moving * u**power) / jnp.where(count > 0, count, 1.0)
     safe = jnp.where(mean > 0, mean, 1.0)
     return jnp.where((count > 0) & (mean > 0), scale * safe ** (1.0 / power), jnp.inf)
+
+
+def _upright(trace: Trace) -> jax.Array:
+    """The rows before the rollout fell (all rows if it never did)."""
+    return ~trace.fallen
+
+
+def _mean_over(x: jax.Array, rows: jax.Array) -> jax.Array:
+    """The mean of x over the selected rows; 0 where none is selected (a fall in the first row)."""
+    count = jnp.sum(rows)
+    return jnp.sum(jnp.where(rows, x, 0.0)) / jnp.maximum(count, 1)
 
 
 def _safe_sqrt(x: jax.Array) -> jax.Array:
