@@ -12,8 +12,9 @@ it is where the balance is. What a controls researcher calls stability is measur
 - fall margin, FALL_PITCH - max |q0|: how close it came to the fall condition.
 
 The balance deviation and the pitch rate are taken over the rows before a fall only (`_upright`):
-once fallen the rollout freezes its state and the controller's q0_cmd drifts (hundreds of rad in
-one search's fallen candidate), so those rows say nothing about how the robot balanced. A fall is
+once fallen the rollout freezes its state, and its rows repeat the fall's last values (q0_cmd
+ran to hundreds of rad in one search's fallen candidate), so they say nothing about how the robot
+balanced. A fall is
 counted and penalised by itself (`fell`, the loss's fall term).
 
 The lean (|q0| from upright) is still reported (lean_rms, lean_max).
