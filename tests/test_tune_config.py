@@ -29,10 +29,10 @@ def test_defaults_resolve_for_cpu_and_gpu():
     assert M.iterations_for("cmaes", gpu, len(C.DEFAULT_PARAMS), n_sc) == 6 and gpu["popsize"] == 256
     assert {"follow_d", "follow_m", "load_bandwidth", "v_a", "alpha"} <= set(C.DEFAULT_PARAMS) <= set(P.TUNABLE)
     assert "q0_weight" not in P.TUNABLE
-    # the GPU's search prices the balance deviation harder (README, "GPU"); the CPU's keeps the loss's
-    # own scale; a flag still sets it on either
-    assert C.defaults(False)["weights"] == cost.LossWeights()._asdict()
-    assert C.defaults(True)["weights"] == {**cost.LossWeights()._asdict(), "balance_scale": 0.02}
+    # both searches price the balance deviation harder than the loss's own scale (README, "The CPU
+    # default", "GPU"); a flag still sets it on either
+    assert C.defaults(False)["weights"] == C.defaults(True)["weights"] == {**cost.LossWeights()._asdict(),
+                                                                           "balance_scale": 0.02}
     args = O.parser().parse_args(["--weights.balance_scale", "0.1"])
     assert O.configuration(args, gpu=True)["weights"]["balance_scale"] == 0.1
 

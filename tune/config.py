@@ -90,20 +90,24 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # The whole scenario, not its first 20 s: gains tuned on 20 s fell after them (at 26.9 s on the
 # paper's scenario; README, "The CPU default"). MJX's gradient on this CPU runs at ~1 % of the C
 # engine's speed (README, "Tuning").
+# Both sizes' searches price the balance deviation 2.5x harder than LossWeights' 0.05 rad: at 0.02 rad
+# the GPU's search kept the working gains' balance and transferred better held out (README, "GPU"),
+# and so did the CPU's once the stability term left a fall's frozen rows out (600eba5): one run each
+# at 3203a97, 0.05 rad gave twice the working gains' balance deviation everywhere, 0.02 rad less
+# than theirs everywhere and more of the force saving on the paper's scenario (README, "The CPU default").
+SEARCH_WEIGHTS = {"balance_scale": 0.02}
 CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 324, "start_spread": 0.5},
+            "weights": SEARCH_WEIGHTS,
             "scenarios": {"names": ["paper"], "n_random": 2, **PARTNERS},
             "evaluate": {"n_random": 2}}
 # A GPU takes the full size: CMA-ES on MJX over the paper's whole scenario and 15 partners, 256
 # candidates a generation (4,096 rollouts in one batch: 66 s a generation on one H200), 6 generations.
 # The gradient over the whole scenario costs ~5 ms a step in sequence whatever the batch (over 4 h
-# for 60 iterations: README, "GPU"); a larger population is nearly free. Its search prices the
-# balance deviation 2.5x harder than LossWeights' 0.05 rad: measured (README, "GPU"), at 0.02 rad it
-# keeps the working gains' balance and transfers better held out for a little of the saving; the
-# CPU's 108 candidates lose most of their saving at 0.02 (README, "The CPU default"), so it keeps 0.05.
+# for 60 iterations: README, "GPU"); a larger population is nearly free.
 GPU_PARTNERS, GPU_POPSIZE, GPU_GENERATIONS = 15, 256, 6
 GPU_SIZE = {"tune": {"method": "cmaes", "popsize": GPU_POPSIZE,
                      "budget": GPU_GENERATIONS * GPU_POPSIZE * (1 + GPU_PARTNERS)},  # rollouts: the paper's + partners
-            "weights": {"balance_scale": 0.02},
+            "weights": SEARCH_WEIGHTS,
             "scenarios": {"names": ["paper"], "n_random": GPU_PARTNERS, **PARTNERS},
             "evaluate": {"n_random": 8}}
 SECTIONS = ("tune", "bounds", "weights", "controller", "scenarios", "evaluate")
