@@ -106,7 +106,7 @@ class _BlackBox:
                 raise ValueError("forward rollouts in several streams need the run's configuration (cfg=)")
             self.fwd = ST.Streams(forward_recipe, (cfg,), self.streams)
         else:
-            fwd = jax.jit(jax.vmap(lambda z, sc: _loss_and_aux(problem, z, sc), in_axes=(0, None)))
+            fwd = _forward(problem)
             self.fwd = lambda z, sc: jax.device_get(fwd(z, sc))
 
     def evaluate(self, z: np.ndarray):
@@ -123,7 +123,11 @@ def forward_recipe(cfg: dict[str, Any]):
     configuration, built anew (in each of twmm_jax.streams' processes)."""
     from twmm_jax import robot as rb
 
-    problem = PR.build(cfg, rb.load())
+    return _forward(PR.build(cfg, rb.load()))
+
+
+def _forward(problem: Problem):
+    """The jitted forward (z batch, scenarios) -> (loss, aux) of a problem, vmapped over the candidates."""
     return jax.jit(jax.vmap(lambda z, sc: _loss_and_aux(problem, z, sc), in_axes=(0, None)))
 
 
