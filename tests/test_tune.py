@@ -94,6 +94,24 @@ def test_upright_change_compares_only_the_scenarios_neither_set_fell_in():
     assert none["upright"] == 0 and np.isnan(none["burden_vs_paper_upright"])
 
 
+def test_new_falls_names_the_scenarios_only_the_tuned_gains_fall_in():
+    """Hand-made per-scenario rows: the paper's gains fall in two partners, the tuned gains in one
+    other (a group count of 1 against 2, which reads as better) and in one the paper's gains fall in too."""
+    rows = [("paper", "paper", "tuned", 0), ("paper", "paper", "paper", 0),
+            ("partners", "a", "tuned", 1), ("partners", "a", "paper", 1),
+            ("partners", "b", "tuned", 0), ("partners", "b", "paper", 1),
+            ("partners", "c", "tuned", 1), ("partners", "c", "paper", 0),
+            ("partners", "c", "table_iv", 1)]
+    per = pd.DataFrame([{"group": g, "scenario": s, "params": p, "falls": f, "force_peak": 10.0 + i}
+                        for i, (g, s, p, f) in enumerate(rows)])
+    got = EV.new_falls(per)
+    assert list(zip(got.group, got.scenario)) == [("partners", "c")]
+    text = EV.format_new_falls(per)
+    assert text.startswith("WARNING") and "partners c: peak 16.0 N" in text
+    safe = per[per.scenario != "c"]
+    assert EV.new_falls(safe).empty and not EV.format_new_falls(safe).startswith("WARNING")
+
+
 def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
     out, _ = random_run
     assert EV.main([str(out), "--horizon", "0.3"]) == 0
@@ -119,6 +137,7 @@ def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
         assert pair.loc["mjx", "force_rms"] == pytest.approx(pair.loc["c", "force_rms"], rel=1e-6)
     text = capsys.readouterr().out
     assert "never_reconfigures" in text and "the engines agree" in text
+    assert EV.format_new_falls(per) in text  # the per-scenario falls check, printed
     for picture in ("paper_vs_tuned.png", "tuned.gif"):  # from the evaluation's own rollouts
         assert (out / picture).stat().st_size > 0
 

@@ -241,6 +241,27 @@ def format_table(df) -> str:
     return "\n".join(lines)
 
 
+def new_falls(per):
+    """The rows of a per-scenario frame (evaluation_scenarios.csv's) in which the tuned gains fall and
+    the working paper gains do not: what a group's fall count hides when the paper gains fall
+    elsewhere (1 fall against 2 reads as better)."""
+    key = ["group", "scenario"]
+    tuned = per[per["params"] == "tuned"].set_index(key)
+    paper = per[per["params"] == "paper"].set_index(key)
+    fell = (tuned["falls"] > 0) & ~(paper["falls"].reindex(tuned.index) > 0)
+    return tuned[fell].reset_index()
+
+
+def format_new_falls(per) -> str:
+    """A warning line per scenario of new_falls(per), or one line saying there is none."""
+    rows = new_falls(per)
+    if rows.empty:
+        return "the tuned gains fall in no scenario in which the working paper gains stay up"
+    lines = [f"WARNING: the tuned gains fall in {len(rows)} scenario(s) in which the working paper gains stay up:"]
+    lines += [f"  {r.group} {r.scenario}: peak {r.force_peak:.1f} N" for r in rows.itertuples()]
+    return "\n".join(lines)
+
+
 def format_engines(df) -> str:
     title = f"the paper's scenario ({df.iloc[0].seconds:g} s) on both engines:"
     lines = [title, f"{'params':<12}{'engine':>7}{'RMS|F| N':>9}{'peak N':>8}{'balance':>8}{'falls':>6}{'V end/mv':>9}"]
@@ -273,6 +294,8 @@ def main(argv=None) -> int:
             raise ValueError(f"{out} has no config.toml: not a tuning run")
         with open(out / "config.toml", "rb") as f:
             prec = args.precision or tomllib.load(f).get("tune", {}).get("precision", "float32")
+        import pandas as pd
+
         from twmm_jax import precision
 
         precision.set_precision(prec)
@@ -282,6 +305,7 @@ def main(argv=None) -> int:
         df, engines = evaluate(out, engine=args.engine, check_engines=not args.no_engine_check, horizon=args.horizon,
                                engines_horizon=args.engines_horizon, animate=not args.no_animation)
         print(format_table(df))
+        print(format_new_falls(pd.read_csv(out / "evaluation_scenarios.csv")))
         if engines is not None:
             print(format_engines(engines))
         print(f"wrote {out / 'evaluation.csv'}, {out / 'evaluation_scenarios.csv'}"
