@@ -19,6 +19,8 @@ DIR/evaluation.csv, DIR/evaluation_scenarios.csv (the same metrics per scenario:
 falls in, which one a group's mean hides), DIR/engines.csv, DIR/paper_vs_tuned.png (from the paper
 group's rollouts) and, from the command, DIR/tuned.gif (the tuned gains on the paper's scenario,
 animated).
+Under the table, a line names each scenario in which the tuned gains fall and the paper's gains
+do not (new_falls): a group's fall count hides it when the paper's gains fall elsewhere.
 """
 from __future__ import annotations
 
