@@ -264,6 +264,13 @@ def format_new_falls(per) -> str:
     return "\n".join(lines)
 
 
+def new_falls_line(out: str | pathlib.Path) -> str:
+    """format_new_falls of a judged run's DIR/evaluation_scenarios.csv."""
+    import pandas as pd
+
+    return format_new_falls(pd.read_csv(pathlib.Path(out) / "evaluation_scenarios.csv"))
+
+
 def format_engines(df) -> str:
     title = f"the paper's scenario ({df.iloc[0].seconds:g} s) on both engines:"
     lines = [title, f"{'params':<12}{'engine':>7}{'RMS|F| N':>9}{'peak N':>8}{'balance':>8}{'falls':>6}{'V end/mv':>9}"]
@@ -296,8 +303,6 @@ def main(argv=None) -> int:
             raise ValueError(f"{out} has no config.toml: not a tuning run")
         with open(out / "config.toml", "rb") as f:
             prec = args.precision or tomllib.load(f).get("tune", {}).get("precision", "float32")
-        import pandas as pd
-
         from twmm_jax import precision
 
         precision.set_precision(prec)
@@ -307,7 +312,7 @@ def main(argv=None) -> int:
         df, engines = evaluate(out, engine=args.engine, check_engines=not args.no_engine_check, horizon=args.horizon,
                                engines_horizon=args.engines_horizon, animate=not args.no_animation)
         print(format_table(df))
-        print(format_new_falls(pd.read_csv(out / "evaluation_scenarios.csv")))
+        print(new_falls_line(out))
         if engines is not None:
             print(format_engines(engines))
         print(f"wrote {out / 'evaluation.csv'}, {out / 'evaluation_scenarios.csv'}"

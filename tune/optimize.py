@@ -239,8 +239,6 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     summary = report.finish(out, cfg, problem, state["history"], robot, figure=args.no_evaluate)
     print(json.dumps(summary["best"], indent=1))
     if not args.no_evaluate:
-        import pandas as pd
-
         from tune import evaluate as EV
 
         # a run on MJX is checked in MuJoCo's C engine; a run on the C engine already is the C
@@ -248,7 +246,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
         on_mjx = cfg["tune"]["engine"] == "mjx"
         df, engines = EV.evaluate(out, robot=robot, check_engines=on_mjx, animate=True)
         print(EV.format_table(df))
-        print(EV.format_new_falls(pd.read_csv(out / "evaluation_scenarios.csv")))
+        print(EV.new_falls_line(out))
         if on_mjx:
             print(EV.format_engines(engines))
         else:

@@ -14,8 +14,7 @@ it is where the balance is. What a controls researcher calls stability is measur
 The balance deviation and the pitch rate are taken over the rows before a fall only (`_upright`):
 once fallen the rollout freezes its state, and its rows repeat the fall's last values (q0_cmd
 ran to hundreds of rad in one search's fallen candidate), so they say nothing about how the robot
-balanced. A fall is
-counted and penalised by itself (`fell`, the loss's fall term).
+balanced. A fall is counted and penalised by itself (`fell`, the loss's fall term).
 
 The lean (|q0| from upright) is still reported (lean_rms, lean_max).
 """
