@@ -112,6 +112,31 @@ def test_new_falls_names_the_scenarios_only_the_tuned_gains_fall_in():
     assert EV.new_falls(safe).empty and not EV.format_new_falls(safe).startswith("WARNING")
 
 
+def test_first_iterations_judge_the_best_candidate_a_shorter_run_had(random_run, tmp_path, capsys):
+    """A three-iteration history made from the run's rows (the losses set by hand: the best upright
+    candidate of the first two is iteration 1's second row; iteration 2 holds a better one, and a
+    fallen one better still that best_row passes over)."""
+    out, _ = random_run
+    rows = _history(out).head(2)
+    h = pd.concat([rows.assign(iteration=i) for i in range(3)], ignore_index=True)
+    h["loss"] = [5.0, 4.0, 3.0, 2.0, 1.0, 0.5]
+    h["fell"] = [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    h["v_a"] = np.linspace(0.02, 0.07, 6)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / O.CONFIG).write_text((out / O.CONFIG).read_text())
+    h.to_parquet(run / CK.HISTORY)
+    sub = EV.first_iterations(run, 2)
+    best = RE.load_best(sub)
+    assert sub == run / "first_2" and (sub / O.CONFIG).read_text() == (out / O.CONFIG).read_text()
+    assert (best["best"]["iteration"], best["best"]["loss"]) == (1, 2.0)
+    assert best["all_tuned_params"]["v_a"] == pytest.approx(h.v_a[3])
+    assert RE.load_best(EV.first_iterations(run, 3))["best"]["loss"] == 1.0  # not the fallen 0.5
+    for bad in ("0", "4"):
+        assert EV.main([str(run), "--first", bad]) == 2
+        assert "--first must be an iteration count from 1 to the run's 3" in capsys.readouterr().err
+
+
 def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
     out, _ = random_run
     assert EV.main([str(out), "--horizon", "0.3"]) == 0

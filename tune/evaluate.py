@@ -21,6 +21,8 @@ group's rollouts) and, from the command, DIR/tuned.gif (the tuned gains on the p
 animated).
 Under the table, a line names each scenario in which the tuned gains fall and the paper's gains
 do not (new_falls): a group's fall count hides it when the paper's gains fall elsewhere.
+With --first N the same judgement is made of the best candidate of the run's first N iterations,
+in DIR/first_N (first_iterations): what a shorter black-box run would have returned.
 """
 from __future__ import annotations
 
@@ -211,6 +213,36 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
     return df, engines
 
 
+def first_iterations(out: str | pathlib.Path, n: int) -> pathlib.Path:
+    """DIR/first_N: the run's config.toml and a best_params.json for the best candidate of its first
+    n iterations (report.best_row over them), to be judged as evaluate(DIR/first_N).
+
+    For CMA-ES and random search (a fixed population, one seed) that candidate is what the same run
+    with an n-iteration budget would have returned: a generation depends only on the earlier ones.
+    For the gradient it is not (its learning-rate schedule spans the run's iterations).
+    """
+    import shutil
+
+    import pandas as pd
+
+    from tune import checkpoint as CK
+
+    out = pathlib.Path(out)
+    if not (out / CK.HISTORY).exists():
+        raise ValueError(f"{out} has no {CK.HISTORY}: not a tuning run")
+    history = pd.read_parquet(out / CK.HISTORY)
+    done = int(history["iteration"].max()) + 1
+    if int(n) != n or not 1 <= n <= done:
+        raise ValueError(f"--first must be an iteration count from 1 to the run's {done}, got {n!r}")
+    rows = [{k: v.item() if hasattr(v, "item") else v for k, v in r.items()}
+            for r in history[history["iteration"] < n].to_dict("records")]
+    sub = out / f"first_{int(n)}"
+    sub.mkdir(exist_ok=True)
+    shutil.copy(out / "config.toml", sub / "config.toml")
+    report.write_best(sub, load_config(sub), report.best_row(rows))
+    return sub
+
+
 def _in_group_order(frame):
     """The rows sorted by GROUPS' order (stable: within a group, as they came)."""
     import pandas as pd
@@ -293,6 +325,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-animation", action="store_true", help="skip DIR/tuned.gif")
     ap.add_argument("--precision", choices=("float32", "float64"), default=None,
                     help="of the rollouts (default: the run's; float64 judges a float32 run more exactly)")
+    ap.add_argument("--first", type=int, default=None, metavar="N",
+                    help="judge the best candidate of the run's first N iterations instead, in DIR/first_N "
+                         "(for CMA-ES and random search: what an N-iteration run would have returned)")
     ap.add_argument("--engines-horizon", type=float, default=None,
                     help=f"seconds of the paper scenario on both engines (0: whole; default: whole, or "
                          f"{CPU_ENGINE_CHECK_S:g} s on a CPU)")
@@ -309,6 +344,11 @@ def main(argv=None) -> int:
         precision.enable_compilation_cache()
         if args.horizon < 0 or (args.engines_horizon is not None and args.engines_horizon < 0):
             raise ValueError("--horizon and --engines-horizon must be >= 0 seconds")
+        if args.first is not None:
+            out = first_iterations(out, args.first)
+            best = report.load_best(out)["best"]
+            print(f"the best of the first {args.first} iterations: iteration {best['iteration']}, candidate "
+                  f"{best['start']}, training loss {best['loss']:.4f}, {best['rollouts']} rollouts; judged in {out}")
         df, engines = evaluate(out, engine=args.engine, check_engines=not args.no_engine_check, horizon=args.horizon,
                                engines_horizon=args.engines_horizon, animate=not args.no_animation)
         print(format_table(df))

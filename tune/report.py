@@ -24,11 +24,9 @@ def tuned_params(cfg: dict[str, Any], best: dict[str, Any]) -> P.Params:
     return P.BASES[cfg["tune"]["base"]]._replace(**{n: best[n] for n in cfg["tune"]["params"]})
 
 
-def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[str, Any]], robot, *,
-           figure: bool = True) -> dict[str, Any]:
-    """best_params.json, loss_curves.png and (with `figure`) paper_vs_tuned.png; tune.evaluate draws
-    the latter from its own rollouts of the paper's scenario when it follows."""
-    best = best_row(history)
+def write_best(out: pathlib.Path, cfg: dict[str, Any], best: dict[str, Any]) -> dict[str, Any]:
+    """DIR/best_params.json for the history row `best`: the tuned values beside Table IV's and the
+    working paper gains, and every parameter of the tuned set (what tune.evaluate reads)."""
     tuned = tuned_params(cfg, best)
     names = cfg["tune"]["params"]
     summary = {
@@ -41,6 +39,16 @@ def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[s
         "bounds": cfg["bounds"],
     }
     (out / BEST).write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[str, Any]], robot, *,
+           figure: bool = True) -> dict[str, Any]:
+    """best_params.json, loss_curves.png and (with `figure`) paper_vs_tuned.png; tune.evaluate draws
+    the latter from its own rollouts of the paper's scenario when it follows."""
+    best = best_row(history)
+    tuned = tuned_params(cfg, best)
+    summary = write_best(out, cfg, best)
     loss_curves(history, out / "loss_curves.png")
     if figure:
         paper_vs_tuned(robot, tuned, out / "paper_vs_tuned.png", horizon=cfg["tune"]["figure_horizon"],
