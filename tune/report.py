@@ -26,7 +26,8 @@ def tuned_params(cfg: dict[str, Any], best: dict[str, Any]) -> P.Params:
 
 def write_best(out: pathlib.Path, cfg: dict[str, Any], best: dict[str, Any]) -> dict[str, Any]:
     """DIR/best_params.json for the history row `best`: the tuned values beside Table IV's and the
-    working paper gains, and every parameter of the tuned set (what tune.evaluate reads)."""
+    working paper gains, and every parameter of the tuned controller (all_tuned_params: what
+    tune.evaluate reads)."""
     tuned = tuned_params(cfg, best)
     names = cfg["tune"]["params"]
     summary = {
