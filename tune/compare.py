@@ -228,13 +228,12 @@ def _rescore(out: pathlib.Path, methods: list[str], engine: str):
     cfg = EV.load_config(out / methods[0])
     cfg["tune"]["engine"] = engine
     problem = PR.build(cfg, robot)
-    fwd = jax.jit(jax.vmap(problem.evaluate, in_axes=(0, None)))
     zs = [problem.z0]
     for m in methods:
         best = report.load_best(out / m)
         theta = np.array([best["all_tuned_params"][n] for n in problem.names])
         zs.append(np.asarray(T.to_z(theta, problem.low, problem.high)))
-    ev = jax.device_get(fwd(np.stack(zs), problem.scenarios.scenarios))
+    ev = jax.device_get(problem.evaluate_batch(np.stack(zs), problem.scenarios.scenarios))
     return float(ev.loss[0]), {m: float(ev.loss[i + 1]) for i, m in enumerate(methods)}, \
         {m: float(ev.metrics.fell[i + 1]) for i, m in enumerate(methods)}
 

@@ -84,22 +84,37 @@ def _run(robot, cfg, batch, sset, engine: str, seconds: float, traces: bool = Fa
     with `traces` the rollouts' traces too."""
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from twmm_jax import batch as B
     from twmm_jax import cost, sim
     from twmm_jax.control import controller as ctl
+    from twmm_jax.control import params as P
 
-    rollout = sim.make_rollout(robot, sim.n_steps_for(robot, seconds), engine=engine,
-                               controller=ctl.make(robot, ctl.Design(**cfg["controller"])))
+    n_steps = sim.n_steps_for(robot, seconds)
+    controller = ctl.make(robot, ctl.Design(**cfg["controller"]))
     weights = cost.LossWeights(**cfg["weights"])
+    dt = robot.dt * sim.DECIMATION
+    scenarios = jax.tree.map(jnp.asarray, sset.scenarios)
+    if engine == "c":  # every (candidate, scenario) in one host-driven loop (twmm_jax.c_loop)
+        from twmm_jax import c_loop
+
+        c, s = P.batch_size(batch), {np.shape(x)[0] for x in jax.tree.leaves(scenarios)}.pop()
+        trace = c_loop.make_batch_rollout(robot, n_steps, controller=controller)(
+            jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), s, axis=0), batch),
+            jax.tree.map(lambda x: jnp.tile(x, (c,) + (1,) * (x.ndim - 1)), scenarios))
+        trace = jax.tree.map(lambda x: x.reshape((c, s) + x.shape[1:]), trace)
+        ev = jax.device_get(jax.jit(jax.vmap(jax.vmap(lambda t: B.evaluation_of(t, dt, weights))))(trace))
+        return (ev, trace) if traces else ev
+    rollout = sim.make_rollout(robot, n_steps, engine=engine, controller=controller)
 
     def one(params, sc):
         trace = rollout(params, sc)
-        ev = B.evaluation_of(trace, robot.dt * sim.DECIMATION, weights)
+        ev = B.evaluation_of(trace, dt, weights)
         return (ev, trace) if traces else ev
 
     fn = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
-    return jax.device_get(fn(batch, jax.tree.map(jnp.asarray, sset.scenarios)))
+    return jax.device_get(fn(batch, scenarios))
 
 
 # MJX on a CPU runs at about 1 % of the C engine's speed: there, by default, the engine check covers

@@ -14,7 +14,6 @@ import optax
 
 from tune import problem as PR
 from tune.problem import Problem
-from twmm_jax import human
 
 
 def make_optimizer(t: dict[str, Any]) -> optax.GradientTransformation:
@@ -106,8 +105,7 @@ class _BlackBox:
                 raise ValueError("forward rollouts in several streams need the run's configuration (cfg=)")
             self.fwd = ST.Streams(forward_recipe, (cfg,), self.streams)
         else:
-            fwd = _forward(problem)
-            self.fwd = lambda z, sc: jax.device_get(fwd(z, sc))
+            self.fwd = _forward(problem)
 
     def evaluate(self, z: np.ndarray):
         zj = jnp.asarray(z, jnp.result_type(float))
@@ -127,14 +125,13 @@ def forward_recipe(cfg: dict[str, Any]):
 
 
 def _forward(problem: Problem):
-    """The jitted forward (z batch, scenarios) -> (loss, aux) of a problem, vmapped over the candidates."""
-    return jax.jit(jax.vmap(lambda z, sc: _loss_and_aux(problem, z, sc), in_axes=(0, None)))
+    """The forward (z batch, scenarios) -> (loss, aux) of a problem in numpy: the loss over the set
+    and what the history records, for each candidate (problem.evaluate_batch, the problem's engine)."""
+    def forward(z, scenarios):
+        ev = jax.device_get(problem.evaluate_batch(z, scenarios))
+        return np.asarray(ev.loss), {**PR.record(ev), "dropped": np.zeros(np.shape(ev.loss), np.int32)}
 
-
-def _loss_and_aux(problem: Problem, z: jax.Array, scenarios: human.Scenario):
-    """The forward loss over the set and what the history records (the problem's engine)."""
-    ev = problem.evaluate(z, scenarios)
-    return ev.loss, {**PR.record(ev), "dropped": jnp.zeros((), jnp.int32)}
+    return forward
 
 
 class CMAES(_BlackBox):

@@ -39,6 +39,7 @@ class Problem(NamedTuple):
     gradient: Callable  # (z, scenarios) -> grad.Gradient over the stacked set (MJX)
     evaluate: Callable  # (z, scenarios) -> batch.Evaluation over the stacked set (the configured engine)
     engine: str
+    evaluate_batch: Callable  # (z batch, scenarios) -> evaluate's for each z, batched (a host loop on the C engine)
 
 
 def to_theta(problem: Problem, z: jax.Array) -> jax.Array:
@@ -81,7 +82,13 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
     def evaluate(z: jax.Array, scenarios: human.Scenario) -> B.Evaluation:
         return set_evaluate(G.with_values(base, names, z_to_theta(z)), scenarios)
 
-    return Problem(names, low, high, base, z0, scen, n_steps, gradient, evaluate, t["engine"])
+    set_evaluate_batch = B.make_set_evaluate_batch(robot, n_steps, weights=weights, engine=t["engine"], design=design)
+    params_of = jax.jit(jax.vmap(lambda z: G.with_values(base, names, z_to_theta(z))))
+
+    def evaluate_batch(z: jax.Array, scenarios: human.Scenario) -> B.Evaluation:
+        return set_evaluate_batch(params_of(jnp.asarray(z)), scenarios)
+
+    return Problem(names, low, high, base, z0, scen, n_steps, gradient, evaluate, t["engine"], evaluate_batch)
 
 
 def record(ev: B.Evaluation) -> dict[str, Any]:

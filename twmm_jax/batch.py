@@ -102,6 +102,37 @@ def make_set_evaluate(
     return evaluate
 
 
+def make_set_evaluate_batch(
+    robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, weights: cost.LossWeights = cost.LossWeights(),
+    *, engine: str = "mjx", design: ctl.Design = ctl.Design(),
+) -> Callable[[P.Params, human.Scenario], Evaluation]:
+    """evaluate(params, scenarios) -> Evaluation with a leading axis B: make_set_evaluate's for each
+    of a batch of B Params (leading axis B) over one stacked scenario set.
+
+    On MuJoCo's C engine its B x S rollouts run in one host-driven loop (twmm_jax.c_loop, about
+    twice as fast on a CPU as the callback inside XLA's loop) and are reduced in one jitted call; on
+    MJX it is make_set_evaluate jitted and vmapped. Not traceable on the C engine (call it from Python).
+    """
+    if engine != "c":
+        return jax.jit(jax.vmap(make_set_evaluate(robot, n_steps, decimation, weights, engine=engine, design=design),
+                                in_axes=(0, None)))
+    from twmm_jax import c_loop
+
+    run = c_loop.make_batch_rollout(robot, n_steps, decimation, controller=ctl.make(robot, design))
+    dt = robot.dt * decimation
+    reduce = jax.jit(jax.vmap(lambda tr: aggregate(jax.vmap(lambda t: evaluation_of(t, dt, weights))(tr))))
+
+    def evaluate(params: P.Params, scenarios: human.Scenario) -> Evaluation:
+        b = P.batch_size(params)
+        s = {np.shape(x)[0] for x in jax.tree.leaves(scenarios)}.pop()
+        each = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), s, axis=0), params)  # (B * S): item i * S + j
+        every = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (b,) + (1,) * (jnp.ndim(x) - 1)), scenarios)
+        trace = run(each, every)
+        return reduce(jax.tree.map(lambda x: x.reshape((b, s) + x.shape[1:]), trace))
+
+    return evaluate
+
+
 def pad(tree, size: int):
     """Pad every leaf's leading axis to `size` by repeating its last row."""
     def grow(a):
@@ -163,4 +194,4 @@ class Batched:
         return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
-__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "evaluation_over_rows", "make_evaluate", "make_set_evaluate", "pad"]
+__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "evaluation_over_rows", "make_evaluate", "make_set_evaluate", "make_set_evaluate_batch", "pad"]

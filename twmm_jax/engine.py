@@ -125,6 +125,7 @@ class _Stepper:
             raise ValueError("the C engine packs [time, qpos, qvel, warm start, ctrl]: a model with actuator "
                              "activations (na > 0) needs another layout")
         cut = np.cumsum((0,) + w_out)
+        self.width_in, self.width_out = sum(w_in), sum(w_out)
         self._layout = (nset, nget, (nset, nset + 6), tuple(zip(cut[4:7], cut[5:8])))
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
@@ -223,6 +224,12 @@ class _Stepper:
         return result.reshape(lead + (-1,)).astype(packed.dtype)
 
 
+def c_stepper(robot: rb.Robot, threads: int = 1) -> _Stepper:
+    """The C engine's batch stepper alone: packed rows (c_pack's) in, packed next states (c_unpack's)
+    out, in numpy, for a loop driven from the host (twmm_jax.c_loop)."""
+    return _Stepper(robot, threads)
+
+
 def _c_state_arrays(d: mujoco.MjData) -> tuple:
     """A CState's fields of a MjData (copies)."""
     return (np.array(d.time), np.array(d.qpos), np.array(d.qvel), np.array(d.qacc_warmstart), np.array(d.site_xpos),
@@ -281,4 +288,4 @@ def _c_engine(robot: rb.Robot, threads: int | None) -> Engine:
     return Engine("c", rest, human.hand_mass, step, False)
 
 
-__all__ = ["CState", "ENGINES", "Engine", "c_pack", "c_unpack", "default_name", "make"]
+__all__ = ["CState", "ENGINES", "Engine", "c_pack", "c_stepper", "c_unpack", "default_name", "make"]

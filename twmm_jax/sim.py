@@ -79,6 +79,106 @@ def rest_qpos(robot: rb.Robot) -> Any:
     return rb.rest_qpos(robot, payload_mass=human.OBJECT_WEIGHT / float(robot.geometry.gravity))
 
 
+class LoopConstants(NamedTuple):
+    """What a rollout fixes at its start: the human's reference frame and the object's weight."""
+
+    origin: jax.Array  # (2,) the handled point at rest, Sigma_W: the human's trajectory starts here
+    psi0: jax.Array  # the object's yaw at rest
+    roll0: jax.Array  # the object's roll at rest
+    weight: jax.Array  # (3,) the object's weight on the hand, Sigma_W
+
+
+class Action(NamedTuple):
+    """One step's controller output and the human's wrench, with what the step's trace row needs."""
+
+    torques: jax.Array  # (6,) joint torques
+    wrench: jax.Array  # (6,) force and torque on the hand, Sigma_W
+    ctrl_state: ctl.ControllerState  # the controller's state after this step
+    info: Any  # the controller's step info (q0_cmd, k, V, v_obj, f_hat, x_err)
+    sensed: rb.Sensors  # what the controller read before the step
+    truth: rb.Truth  # the true state before the step
+    f_hum: jax.Array  # (3,) the human's force, Sigma_W
+    yaw: jax.Array  # the human's torque holding the object's direction
+
+
+class ClosedLoop(NamedTuple):
+    """A closed-loop step as pure functions around the physics step, so that every driver (the
+    lax.scan of `make_rollout`, the host loop of `twmm_jax.c_loop`) runs the same code:
+
+        carry, const = loop.start(params, sc, state0)
+        act = loop.act(params, sc, const, carry)                     # sense, control, the human
+        carry, row = loop.settle(sc, const, carry, act, phys_next)   # guards and the trace row
+    where phys_next is the engine's step of carry.phys under act.torques and act.wrench (active
+    while not carry.fallen).
+    """
+
+    start: Callable[..., tuple]
+    act: Callable[..., Action]
+    settle: Callable[..., tuple]
+
+
+def closed_loop(robot: rb.Robot, eng: E.Engine, *, controller: ctl.Controller | None = None,
+                fall_pitch: float = FALL_PITCH, hold_roll: bool = True) -> ClosedLoop:
+    """The closed loop's parts on an engine (see ClosedLoop; make_rollout documents the arguments)."""
+    controller = controller or ctl.make(robot)
+    dt = robot.dt
+    gravity = robot.geometry.gravity
+    qpos_at_rest = rb.rest_qpos_fn(robot)
+
+    def start(params: Params, sc: human.Scenario, state0: Any = None) -> tuple[_Carry, LoopConstants]:
+        phys = eng.rest(qpos_at_rest(sc.object_weight / gravity)) if state0 is None else state0
+        s0 = rb.sense(robot, phys)
+        t0 = rb.truth(robot, phys)
+        psi0, _ = human.object_yaw(t0.cp_pos, t0.ee_pos, t0.cp_vel, t0.ee_vel)
+        roll0, _ = human.object_roll(t0.obj_axis, t0.obj_up, t0.obj_omega)
+        weight = human.weight_force(sc)
+        carry = _Carry(
+            phys=phys, ctrl_state=controller.init(params, s0, to_robot_frame(s0.phi, weight)), obj_vel=t0.ee_vel,
+            obj_acc=jnp.zeros(3, t0.ee_vel.dtype), fallen=jnp.array(False), diverged=jnp.array(False),
+        )
+        return carry, LoopConstants(t0.ee_pos[:2], psi0, roll0, weight)
+
+    def act(params: Params, sc: human.Scenario, k: LoopConstants, c: _Carry) -> Action:
+        s = rb.sense(robot, c.phys)
+        tr = rb.truth(robot, c.phys)
+        torques, cstate, info = controller.step(params, c.ctrl_state, s)
+        f_hum, f_hand = human.human_force(sc, c.phys.time, k.origin, tr.ee_pos[:2], tr.ee_vel[:2], c.obj_acc[:2], gravity)
+        psi, psi_dot = human.object_yaw(tr.cp_pos, tr.ee_pos, tr.cp_vel, tr.ee_vel)
+        yaw = human.yaw_torque(sc, k.psi0, psi, psi_dot)
+        torque = jnp.stack([0.0 * yaw, 0.0 * yaw, yaw])
+        if hold_roll:
+            torque = torque + human.roll_torque(k.roll0, *human.object_roll(tr.obj_axis, tr.obj_up, tr.obj_omega)) \
+                * tr.obj_axis
+        wrench = jnp.concatenate([f_hand + k.weight, torque])
+        return Action(torques, wrench, cstate, info, s, tr, f_hum, yaw)
+
+    def settle(sc: human.Scenario, k: LoopConstants, c: _Carry, a: Action, phys_next: Any) -> tuple[_Carry, Trace]:
+        s, tr, info, torques, cstate, yaw = a.sensed, a.truth, a.info, a.torques, a.ctrl_state, a.yaw
+        s_next = rb.sense(robot, phys_next)
+        tr_next = rb.truth(robot, phys_next)
+        finite = jnp.isfinite(phys_next.qpos).all() & jnp.isfinite(phys_next.qvel).all()
+        fallen = c.fallen | ~(finite & (jnp.abs(s_next.q0) < fall_pitch))
+        diverged = c.diverged | (~c.fallen & ~finite)
+        # divergence guard: once fallen, the state is frozen (fixed shapes, finite values)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(fallen, b, a), new, old)  # noqa: E731
+        phys_next = keep(phys_next, c.phys)
+        cstate = keep(cstate, c.ctrl_state)
+        s_next, tr_next = keep((s_next, tr_next), (s, tr))
+        obj_vel = jnp.where(fallen, c.obj_vel, tr_next.ee_vel)
+        obj_acc = jnp.where(fallen, c.obj_acc, (tr_next.ee_vel - tr.ee_vel) / dt)
+        des, _, _ = human.desired(sc, phys_next.time)
+        row = Trace(
+            t=phys_next.time, q0=s_next.q0, q0_dot=s_next.q0_dot, q0_cmd=info.q0_cmd, phi=s_next.phi,
+            phi_dot=s_next.phi_dot, k=info.k, manipulability=info.manipulability, v_obj=info.v_obj,
+            f_hum=jnp.where(fallen, 0.0, a.f_hum), f_hat=info.f_hat, yaw_torque=jnp.where(fallen, 0.0, yaw), obj_pos=tr_next.ee_pos, obj_vel=obj_vel,
+            obj_des=k.origin + des, base_pos=phys_next.qpos[:3], qpos=phys_next.qpos, ctrl=torques, x_err=info.x_err, fallen=fallen,
+            diverged=diverged,
+        )
+        return _Carry(phys_next, cstate, obj_vel, obj_acc, fallen, diverged), row
+
+    return ClosedLoop(start, act, settle)
+
+
 def make_rollout(
     robot: rb.Robot, n_steps: int, decimation: int = DECIMATION, *, engine: str | E.Engine = "mjx",
     fall_pitch: float = FALL_PITCH, controller: ctl.Controller | None = None, checkpoint: bool = False,
@@ -106,60 +206,16 @@ def make_rollout(
     if truncate_every is not None and truncate_every <= 0:
         raise ValueError(f"truncate_every must be a positive number of segments, got {truncate_every}")
     eng = engine if isinstance(engine, E.Engine) else E.make(robot, engine)
-    controller = controller or ctl.make(robot)
-    dt = robot.dt
-    gravity = robot.geometry.gravity
-    qpos_at_rest = rb.rest_qpos_fn(robot)
+    loop = closed_loop(robot, eng, controller=controller, fall_pitch=fall_pitch, hold_roll=hold_roll)
 
     def rollout(params: Params, sc: human.Scenario, state0: Any = None) -> Trace:
         """Closed-loop rollout from state0 (default: at rest, balanced with the scenario's object)."""
-        phys = eng.rest(qpos_at_rest(sc.object_weight / gravity)) if state0 is None else state0
+        carry, const = loop.start(params, sc, state0)
         model = eng.model_for(sc)
-        s0 = rb.sense(robot, phys)
-        t0 = rb.truth(robot, phys)
-        origin = t0.ee_pos[:2]
-        psi0, _ = human.object_yaw(t0.cp_pos, t0.ee_pos, t0.cp_vel, t0.ee_vel)
-        roll0, _ = human.object_roll(t0.obj_axis, t0.obj_up, t0.obj_omega)
-        weight = human.weight_force(sc)
-        carry = _Carry(
-            phys=phys, ctrl_state=controller.init(params, s0, to_robot_frame(s0.phi, weight)), obj_vel=t0.ee_vel,
-            obj_acc=jnp.zeros(3, t0.ee_vel.dtype), fallen=jnp.array(False), diverged=jnp.array(False),
-        )
 
         def one_step(c: _Carry, _):
-            s = rb.sense(robot, c.phys)
-            tr = rb.truth(robot, c.phys)
-            torques, cstate, info = controller.step(params, c.ctrl_state, s)
-            f_hum, f_hand = human.human_force(sc, c.phys.time, origin, tr.ee_pos[:2], tr.ee_vel[:2], c.obj_acc[:2], gravity)
-            psi, psi_dot = human.object_yaw(tr.cp_pos, tr.ee_pos, tr.cp_vel, tr.ee_vel)
-            yaw = human.yaw_torque(sc, psi0, psi, psi_dot)
-            torque = jnp.stack([0.0 * yaw, 0.0 * yaw, yaw])
-            if hold_roll:
-                torque = torque + human.roll_torque(roll0, *human.object_roll(tr.obj_axis, tr.obj_up, tr.obj_omega)) \
-                    * tr.obj_axis
-            wrench = jnp.concatenate([f_hand + weight, torque])
-            phys_next = eng.step(model, c.phys, torques, wrench, ~c.fallen)
-            s_next = rb.sense(robot, phys_next)
-            tr_next = rb.truth(robot, phys_next)
-            finite = jnp.isfinite(phys_next.qpos).all() & jnp.isfinite(phys_next.qvel).all()
-            fallen = c.fallen | ~(finite & (jnp.abs(s_next.q0) < fall_pitch))
-            diverged = c.diverged | (~c.fallen & ~finite)
-            # divergence guard: once fallen, the state is frozen (fixed shapes, finite values)
-            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(fallen, b, a), new, old)  # noqa: E731
-            phys_next = keep(phys_next, c.phys)
-            cstate = keep(cstate, c.ctrl_state)
-            s_next, tr_next = keep((s_next, tr_next), (s, tr))
-            obj_vel = jnp.where(fallen, c.obj_vel, tr_next.ee_vel)
-            obj_acc = jnp.where(fallen, c.obj_acc, (tr_next.ee_vel - tr.ee_vel) / dt)
-            des, _, _ = human.desired(sc, phys_next.time)
-            row = Trace(
-                t=phys_next.time, q0=s_next.q0, q0_dot=s_next.q0_dot, q0_cmd=info.q0_cmd, phi=s_next.phi,
-                phi_dot=s_next.phi_dot, k=info.k, manipulability=info.manipulability, v_obj=info.v_obj,
-                f_hum=jnp.where(fallen, 0.0, f_hum), f_hat=info.f_hat, yaw_torque=jnp.where(fallen, 0.0, yaw), obj_pos=tr_next.ee_pos, obj_vel=obj_vel,
-                obj_des=origin + des, base_pos=phys_next.qpos[:3], qpos=phys_next.qpos, ctrl=torques, x_err=info.x_err, fallen=fallen,
-                diverged=diverged,
-            )
-            return _Carry(phys_next, cstate, obj_vel, obj_acc, fallen, diverged), row
+            act = loop.act(params, sc, const, c)
+            return loop.settle(sc, const, c, act, eng.step(model, c.phys, act.torques, act.wrench, ~c.fallen))
 
         def segment(c: _Carry):
             c, rows = jax.lax.scan(one_step, c, None, length=decimation)
@@ -181,4 +237,4 @@ def make_rollout(
     return rollout
 
 
-__all__ = ["DECIMATION", "FALL_PITCH", "Trace", "make_rollout", "n_steps_for", "rest_qpos", "to_robot_frame"]
+__all__ = ["Action", "ClosedLoop", "DECIMATION", "FALL_PITCH", "LoopConstants", "Trace", "closed_loop", "make_rollout", "n_steps_for", "rest_qpos", "to_robot_frame"]

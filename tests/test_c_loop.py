@@ -1,0 +1,52 @@
+"""c_loop.py: the host-driven C-engine loop gives the trace of the rollout that runs inside XLA
+(sim.make_rollout(engine="c"), the suite's c_rollout), item by item, falls included."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import SHORT_STEPS
+from twmm_jax import c_loop
+from twmm_jax.control import params as P
+
+TOL = 1e-8  # absolute, every field: two compilations of the same arithmetic round differently (~1e-13 seen)
+
+
+def _items(scenario):
+    """Three parameter sets (the working gains, 20 % spread, and wrong-signed wheel gains that fall)
+    and the scenario, a 1.5 x damper of a human for the middle one."""
+    rng = np.random.default_rng(3)
+    spread = P.Params(*[v * s for v, s in zip(P.PAPER, np.exp(0.2 * rng.normal(size=len(P.FIELDS))))])
+    params = [P.PAPER, spread, P.PAPER._replace(wheel_kp=-900.0, wheel_kv=-60.0)]
+    scenarios = [scenario, scenario._replace(human_d=scenario.human_d * 1.5), scenario]
+    return params, scenarios
+
+
+def test_host_loop_equals_the_rollout_in_xla(robot, c_rollout, scenario):
+    """Three items stepped in two parts (the second padded): each item's trace equals its rollout
+    inside XLA's loop, the fallen one (frozen after its fall) too."""
+    params, scenarios = _items(scenario)
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *xs)  # noqa: E731
+    trace = c_loop.make_batch_rollout(robot, SHORT_STEPS, groups=2)(
+        stack([P.as_arrays(p) for p in params]), stack(scenarios))
+    assert trace.t.shape == (3, SHORT_STEPS // 10)
+    falls = []
+    for i, (p, sc) in enumerate(zip(params, scenarios)):
+        ref = c_rollout(P.as_arrays(p), sc)
+        for name, a, b in zip(trace._fields, trace, ref):
+            assert np.asarray(a[i]).dtype == np.asarray(b).dtype, name
+            np.testing.assert_allclose(np.asarray(a[i], float), np.asarray(b, float), atol=TOL, rtol=0, err_msg=name)
+        falls.append(bool(np.asarray(ref.fallen)[-1]))
+    assert falls == [False, False, True]  # the check covers a fall
+
+
+def test_bad_batches_are_errors(robot, scenario):
+    with pytest.raises(ValueError, match="groups must be a positive"):
+        c_loop.make_batch_rollout(robot, SHORT_STEPS, groups=0)
+    with pytest.raises(ValueError, match="multiple of decimation"):
+        c_loop.make_batch_rollout(robot, SHORT_STEPS + 1)
+    run = c_loop.make_batch_rollout(robot, SHORT_STEPS)
+    two = jax.tree.map(lambda x: jnp.stack([jnp.asarray(x)] * 2), P.as_arrays(P.PAPER))
+    three = jax.tree.map(lambda x: jnp.stack([jnp.asarray(x)] * 3), scenario)
+    with pytest.raises(ValueError, match="one leading batch axis"):
+        run(two, three)

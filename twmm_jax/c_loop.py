@@ -1,0 +1,151 @@
+"""Batches of closed-loop rollouts on MuJoCo's C engine, stepped from the host.
+
+    run = c_loop.make_batch_rollout(robot, n_steps)         # the paper's controller, 10-step trace rows
+    trace = run(params, scenarios)                           # both batched (leading axis N): numpy Trace
+
+The same closed loop as `sim.make_rollout(robot, n_steps, engine="c")` (the same `sim.closed_loop`
+parts: the same trace, tests/test_c_loop.py), driven differently: there the physics is a
+`jax.pure_callback` inside XLA's loop; here each step is one jitted, vmapped call (the guards and
+trace row of the last physics step, then sensing, the controller and the human for the next) and
+one call of the C stepper, from Python. On this project's 2-core CPU the callback inside XLA's loop
+costs two to three times what the stepper costs alone, and this loop steps a batch of 36 to 72
+about twice as fast (benchmarks/NOTES.md, 9). With `groups=2` the batch is stepped in two halves:
+one half's jitted call runs on XLA's thread (JAX dispatches it asynchronously) while the other
+half's physics steps on this one.
+
+Forward only and not traceable (a Python loop of n_steps): the black-box tuners, tune.evaluate and
+the sweeps call it where they would jit a vmapped `sim.make_rollout(engine="c")`.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from twmm_jax import engine as E
+from twmm_jax import human, sim
+from twmm_jax import robot as rb
+from twmm_jax.control import controller as ctl
+
+
+OVERLAP_FROM = 32  # items from which a batch is stepped in two overlapping halves by default
+
+
+def make_batch_rollout(
+    robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, *, controller: ctl.Controller | None = None,
+    fall_pitch: float = sim.FALL_PITCH, hold_roll: bool = True, groups: int | None = None, threads: int = 1,
+) -> Callable[..., sim.Trace]:
+    """run(params, scenarios) -> Trace of a batch of C-engine rollouts from rest (see the module docstring).
+
+    Args:
+      robot, n_steps, decimation, controller, fall_pitch, hold_roll: as for sim.make_rollout.
+      groups: the batch is stepped in this many parts, each part's controller call overlapping
+        the next part's physics (1: the whole batch at once); None: 2 from OVERLAP_FROM items, else
+        1 (on the 2-core CPU two halves stepped a batch of 72 1.4x and of 36 1.1x faster than one
+        whole, and a batch of 6 1.3x slower: benchmarks/NOTES.md, 9).
+      threads: the C stepper's pool (engine.make's `threads`).
+    Returns a function of a Params and a Scenario, each with a leading batch axis N on every leaf,
+    giving a Trace of numpy arrays with leading axes (N, n_steps // decimation).
+    """
+    if n_steps <= 0 or decimation <= 0 or n_steps % decimation:
+        raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
+    if groups is not None and groups < 1:
+        raise ValueError(f"groups must be a positive number of parts of the batch, got {groups}")
+    loop = sim.closed_loop(robot, E.make(robot, "c"), controller=controller, fall_pitch=fall_pitch,
+                           hold_roll=hold_roll)
+    stepper = E.c_stepper(robot, threads)
+
+    def pack(sc, c, a):
+        return E.c_pack(c.phys, a.torques, a.wrench, human.hand_mass(sc), ~c.fallen)
+
+    zeros = lambda tree: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tree)  # noqa: E731
+
+    def shapes(params, sc):
+        """The shapes of (params, scenario, constants), of (carry, action) and of a trace row."""
+        c, k = jax.eval_shape(loop.start, params, sc)
+        a = jax.eval_shape(loop.act, params, sc, k, c)
+        out = jax.ShapeDtypeStruct((stepper.width_out,), c.phys.qpos.dtype)
+        row = jax.eval_shape(lambda sc, k, c, a, o: loop.settle(sc, k, c, a, E.c_unpack(o, c.phys))[1], sc, k, c, a, out)
+        return (params, sc, k), (c, a), row, out
+
+    compiled = {}
+
+    def functions(params1, sc1):
+        """(start, advance, rows), jitted and vmapped, for one item's structure: start gives the
+        flat (fixed, state) of a rollout at rest; advance(fixed, state, out, go) settles the last
+        physics step's output `out` where go (else keeps the state: the first call) and acts for the
+        next, giving (state, trace row, the stepper's next input); rows unflattens the rows."""
+        key = (jax.tree.structure((params1, sc1)), tuple((np.shape(x), jnp.result_type(x))
+                                                         for x in jax.tree.leaves((params1, sc1))))
+        if key not in compiled:
+            fixed_like, state_like, row_like, out_like = shapes(params1, sc1)
+            unravel_fixed = lambda f: ravel_pytree(zeros(fixed_like))[1](f)  # noqa: E731
+            unravel_state = lambda s: ravel_pytree(zeros(state_like))[1](s)  # noqa: E731
+
+            def start(params, sc):
+                c, k = loop.start(params, sc)
+                return ravel_pytree((params, sc, k))[0], ravel_pytree((c, zeros(state_like[1])))[0]
+
+            def advance(fixed_flat, state_flat, out, go):
+                params, sc, k = unravel_fixed(fixed_flat)
+                c, a = unravel_state(state_flat)
+                settled, row = loop.settle(sc, k, c, a, E.c_unpack(out, c.phys))
+                c = jax.tree.map(lambda new, old: jnp.where(go, new, old), settled, c)
+                a = loop.act(params, sc, k, c)
+                return ravel_pytree((c, a))[0], ravel_pytree(row)[0], pack(sc, c, a)
+
+            rows = lambda r: ravel_pytree(zeros(row_like))[1](r)  # noqa: E731
+            compiled[key] = (jax.jit(jax.vmap(start)), jax.jit(jax.vmap(advance, in_axes=(0, 0, 0, None))),
+                             jax.jit(jax.vmap(jax.vmap(rows))), out_like)
+        return compiled[key]
+
+    def run(params, scenarios) -> sim.Trace:
+        leaves = jax.tree.leaves((params, scenarios))
+        sizes = {np.shape(x)[0] if np.ndim(x) else None for x in leaves}
+        if len(sizes) != 1 or None in sizes:
+            raise ValueError(f"params and scenarios must share one leading batch axis; got leading sizes {sorted(map(str, sizes))}")
+        n = sizes.pop()
+        g = min(groups or (2 if n >= OVERLAP_FROM else 1), n)
+        size = -(-n // g)
+        item = lambda tree, i: jax.tree.map(lambda x: jnp.asarray(x)[i], tree)  # noqa: E731
+        start_b, advance_b, unravel_rows, out_like = functions(item(params, 0), item(scenarios, 0))
+        fixed, state, packed = [], [], []
+        for lo in range(0, g * size, size):  # the last part padded with the batch's last item
+            idx = np.minimum(np.arange(lo, lo + size), n - 1)
+            f, s0 = start_b(item(params, idx), item(scenarios, idx))
+            s0, _, p0 = advance_b(f, s0, jnp.zeros((size,) + out_like.shape, out_like.dtype), False)  # the first action
+            fixed.append(f), state.append(s0), packed.append(p0)
+        rows = None
+        pending: list = [None] * g
+        n_rows = n_steps // decimation
+
+        def keep(i, r, row):
+            nonlocal rows
+            row = np.asarray(row)
+            if rows is None:
+                rows = np.empty((g * size, n_rows, row.shape[-1]), row.dtype)
+            rows[i * size:(i + 1) * size, r] = row
+
+        for step in range(n_steps):
+            for i in range(g):
+                out = stepper(np.asarray(packed[i]))  # waits for part i's last call; the others run meanwhile
+                if pending[i] is not None:
+                    keep(i, *pending[i])
+                    pending[i] = None
+                state[i], row, packed[i] = advance_b(fixed[i], state[i], out, True)
+                if (step + 1) % decimation == 0:
+                    pending[i] = ((step + 1) // decimation - 1, row)
+        for i in range(g):
+            if pending[i] is not None:
+                keep(i, *pending[i])
+        return jax.tree.map(lambda x: np.asarray(x)[:n], unravel_rows(rows))
+
+    run.parts = functions  # (params item, scenario item) -> the jitted (first, advance, rows): for benchmarks
+    run.stepper = stepper
+    return run
+
+
+__all__ = ["OVERLAP_FROM", "make_batch_rollout"]
