@@ -11,7 +11,9 @@ Rows, each in ms per step of the whole batch (the paper's scenario, float64, the
   controller, the human's force, the stepper's packing) with the stepper between calls;
   it leaves out the trace, the yaw and roll holds and the fall logic, so it is a lower bound;
 - host loop, two groups: the same with the batch in two halves, one half's call dispatched
-  (XLA runs it on its own thread) while the other half's physics steps on the host.
+  (XLA runs it on its own thread) while the other half's physics steps on the host;
+- c_loop, 1 group / 2 groups: the host-driven loop built from these (twmm_jax.c_loop, what the
+  black-box tuners and tune.evaluate run since entry 9), the whole closed loop and its trace.
 With --parts, the controller's step and its parts alone (each vmapped in a scan over the batch,
 at the rest pose moved a little each step): what its XLA:CPU work is made of.
 """
@@ -115,6 +117,11 @@ def main(argv=None) -> int:
                     ob = stepper(np.asarray(kb))
 
             report("host loop, two groups", b, per_step(two_groups))
+        from twmm_jax import c_loop
+
+        for groups in (1, 2) if b >= 2 else (1,):
+            run = c_loop.make_batch_rollout(robot, n, groups=groups)
+            report(f"c_loop, {groups} group{'s' if groups > 1 else ''}", b, per_step(lambda: run(pb, scb)))
     if args.parts:
         for b in [int(x) for x in args.batches.split(",") if x]:
             for name, ms in _controller_parts(robot, controller, cs0, rb.sense(robot, phys0), b, n):

@@ -26,7 +26,8 @@ def test_c_loop_split_runs_at_a_tiny_size(capsys):
     assert c_loop_split.main(["--batches", "2", "--steps", "10", "--parts"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if "ms/step" in line]
     assert [r.split(" batch")[0].strip() for r in rows] == [
-        "in-xla", "in-xla, physics stand-in", "stepper", "host loop", "host loop, two groups", "controller step",
+        "in-xla", "in-xla, physics stand-in", "stepper", "host loop", "host loop, two groups", "c_loop, 1 group",
+        "c_loop, 2 groups", "controller step",
         "base references", "nominal inertia", "RTOB dT/dq", "chain mass matrix", "arm references", "gravity torques"]
 
 
