@@ -50,3 +50,14 @@ def test_bad_batches_are_errors(robot, scenario):
     three = jax.tree.map(lambda x: jnp.stack([jnp.asarray(x)] * 3), scenario)
     with pytest.raises(ValueError, match="one leading batch axis"):
         run(two, three)
+
+
+def test_over_set_pairs_each_candidate_with_each_scenario():
+    """over_set's (i, j) item is candidate i on scenario j (a stand-in run that returns its inputs)."""
+    params = {"gain": np.array([10.0, 20.0])}
+    scenarios = {"mass": np.array([1.0, 2.0, 3.0]), "path": np.arange(6.0).reshape(3, 2)}
+    out = c_loop.over_set(lambda p, s: {"gain": p["gain"], "mass": s["mass"], "path": s["path"]}, params, scenarios)
+    assert out["gain"].shape == (2, 3) and out["path"].shape == (2, 3, 2)
+    np.testing.assert_array_equal(out["gain"], [[10.0] * 3, [20.0] * 3])
+    np.testing.assert_array_equal(out["mass"], [[1.0, 2.0, 3.0]] * 2)
+    np.testing.assert_array_equal(out["path"][1, 2], [4.0, 5.0])

@@ -84,12 +84,10 @@ def _run(robot, cfg, batch, sset, engine: str, seconds: float, traces: bool = Fa
     with `traces` the rollouts' traces too."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from twmm_jax import batch as B
     from twmm_jax import cost, sim
     from twmm_jax.control import controller as ctl
-    from twmm_jax.control import params as P
 
     n_steps = sim.n_steps_for(robot, seconds)
     controller = ctl.make(robot, ctl.Design(**cfg["controller"]))
@@ -99,11 +97,7 @@ def _run(robot, cfg, batch, sset, engine: str, seconds: float, traces: bool = Fa
     if engine == "c":  # every (candidate, scenario) in one host-driven loop (twmm_jax.c_loop)
         from twmm_jax import c_loop
 
-        c, s = P.batch_size(batch), {np.shape(x)[0] for x in jax.tree.leaves(scenarios)}.pop()
-        trace = c_loop.make_batch_rollout(robot, n_steps, controller=controller)(
-            jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), s, axis=0), batch),
-            jax.tree.map(lambda x: jnp.tile(x, (c,) + (1,) * (x.ndim - 1)), scenarios))
-        trace = jax.tree.map(lambda x: x.reshape((c, s) + x.shape[1:]), trace)
+        trace = c_loop.over_set(c_loop.make_batch_rollout(robot, n_steps, controller=controller), batch, scenarios)
         ev = jax.device_get(jax.jit(jax.vmap(jax.vmap(lambda t: B.evaluation_of(t, dt, weights))))(trace))
         return (ev, trace) if traces else ev
     rollout = sim.make_rollout(robot, n_steps, engine=engine, controller=controller)

@@ -109,8 +109,8 @@ def make_set_evaluate_batch(
     """evaluate(params, scenarios) -> Evaluation with a leading axis B: make_set_evaluate's for each
     of a batch of B Params (leading axis B) over one stacked scenario set.
 
-    On MuJoCo's C engine its B x S rollouts run in one host-driven loop (twmm_jax.c_loop, about
-    twice as fast on a CPU as the callback inside XLA's loop) and are reduced in one jitted call; on
+    On MuJoCo's C engine its B x S rollouts run in one host-driven loop (twmm_jax.c_loop, 1.4 to 1.7
+    times as fast a step on the 2-core CPU as the callback inside XLA's loop) and are reduced in one jitted call; on
     MJX it is make_set_evaluate jitted and vmapped. Not traceable on the C engine (call it from Python).
     """
     if engine != "c":
@@ -123,12 +123,8 @@ def make_set_evaluate_batch(
     reduce = jax.jit(jax.vmap(lambda tr: aggregate(jax.vmap(lambda t: evaluation_of(t, dt, weights))(tr))))
 
     def evaluate(params: P.Params, scenarios: human.Scenario) -> Evaluation:
-        b = P.batch_size(params)
-        s = {np.shape(x)[0] for x in jax.tree.leaves(scenarios)}.pop()
-        each = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), s, axis=0), params)  # (B * S): item i * S + j
-        every = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (b,) + (1,) * (jnp.ndim(x) - 1)), scenarios)
-        trace = run(each, every)
-        return reduce(jax.tree.map(lambda x: x.reshape((b, s) + x.shape[1:]), trace))
+        P.batch_size(params)  # a one-line error for a bad batch
+        return reduce(c_loop.over_set(run, params, scenarios))
 
     return evaluate
 

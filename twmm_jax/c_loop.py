@@ -9,7 +9,7 @@ parts: the same trace, tests/test_c_loop.py), driven differently: there the phys
 trace row of the last physics step, then sensing, the controller and the human for the next) and
 one call of the C stepper, from Python. On this project's 2-core CPU the callback inside XLA's loop
 costs two to three times what the stepper costs alone, and this loop steps a batch of 36 to 72
-about twice as fast (benchmarks/NOTES.md, 9). With `groups=2` the batch is stepped in two halves:
+1.4 to 1.7 times as fast (benchmarks/NOTES.md, 9). With `groups=2` the batch is stepped in two halves:
 one half's jitted call runs on XLA's thread (JAX dispatches it asynchronously) while the other
 half's physics steps on this one.
 
@@ -148,4 +148,14 @@ def make_batch_rollout(
     return run
 
 
-__all__ = ["OVERLAP_FROM", "make_batch_rollout"]
+def over_set(run: Callable[..., sim.Trace], params, scenarios) -> sim.Trace:
+    """run's traces of each of a batch of B Params (leading axis B) on each of a stacked set of S
+    scenarios, in one loop of B x S rollouts: a Trace with leading axes (B, S)."""
+    b = {np.shape(x)[0] for x in jax.tree.leaves(params)}.pop()
+    s = {np.shape(x)[0] for x in jax.tree.leaves(scenarios)}.pop()
+    each = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), s, axis=0), params)  # item i * S + j: (i, j)
+    every = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (b,) + (1,) * (jnp.ndim(x) - 1)), scenarios)
+    return jax.tree.map(lambda x: x.reshape((b, s) + x.shape[1:]), run(each, every))
+
+
+__all__ = ["OVERLAP_FROM", "make_batch_rollout", "over_set"]
