@@ -44,7 +44,7 @@ def make_batch_rollout(
       robot, n_steps, decimation, controller, fall_pitch, hold_roll: as for sim.make_rollout.
       groups: the batch is stepped in this many parts, each part's controller call overlapping
         the next part's physics (1: the whole batch at once); None: 2 from OVERLAP_FROM items, else
-        1 (on the 2-core CPU two halves stepped a batch of 72 1.4x and of 36 1.1x faster than one
+        1 (on the 2-core CPU two halves stepped a batch of 72 1.6x and of 36 1.2x faster than one
         whole, and a batch of 6 1.3x slower: benchmarks/NOTES.md, 9).
       threads: the C stepper's pool (engine.make's `threads`).
     Returns a function of a Params and a Scenario, each with a leading batch axis N on every leaf,
@@ -143,7 +143,7 @@ def make_batch_rollout(
                 keep(i, *pending[i])
         return jax.tree.map(lambda x: np.asarray(x)[:n], unravel_rows(rows))
 
-    run.parts = functions  # (params item, scenario item) -> the jitted (first, advance, rows): for benchmarks
+    run.parts = functions  # (params item, scenario item) -> the jitted (start, advance, rows) and the output shape
     run.stepper = stepper
     return run
 
