@@ -13,8 +13,9 @@ costs two to three times what the stepper costs alone, and this loop steps a bat
 one half's jitted call runs on XLA's thread (JAX dispatches it asynchronously) while the other
 half's physics steps on this one.
 
-Forward only and not traceable (a Python loop of n_steps): the black-box tuners, tune.evaluate and
-the sweeps call it where they would jit a vmapped `sim.make_rollout(engine="c")`.
+Forward only and not traceable (a Python loop of n_steps): the black-box tuners, tune.evaluate,
+tune.compare and tune.sensitivity call it where they would jit a vmapped `sim.make_rollout(engine="c")`
+(the sweeps still run batch.Batched, the callback inside XLA's loop).
 """
 from __future__ import annotations
 
