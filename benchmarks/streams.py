@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     for rep in range(args.reps + 1):
         for k in counts:
             t0 = time.perf_counter()
-            losses[k] = runs[k](z, sc)[0]
+            losses[k] = runs[k](z, sc, problem.reference)[0]
             dt = time.perf_counter() - t0
             if rep:
                 times[k].append(dt)

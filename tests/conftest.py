@@ -119,18 +119,24 @@ def tuner_step(tuner_problem):
     """The tuner's own step (reverse mode, its default), vmapped over GRAD_BATCH starts, with plain
     SGD at rate 1 and no clipping: z_new = z - dL/dz, so the update is the gradient itself. Called
     as run(z) on the problem's set, or run(z, scenarios) on another stacked set of two: the same
-    program, the suite's one reverse-mode compilation at this size."""
+    program, the suite's one reverse-mode compilation at this size (with its own guard reference:
+    run(z, scenarios, reference))."""
     import jax
+    import jax.numpy as jnp
 
     from tune import methods as M
 
     opt = M.make_optimizer(tuner_config()["tune"])
-    step = jax.jit(jax.vmap(M.step_fn(tuner_problem, opt), in_axes=(0, 0, None)))
+    step = jax.jit(jax.vmap(M.step_fn(tuner_problem, opt), in_axes=(0, 0, None, None)))
 
-    def run(z, scenarios=None):
+    def run(z, scenarios=None, reference=None):
         if z.shape[0] != GRAD_BATCH:
             raise ValueError(f"tuner_step takes {GRAD_BATCH} starts, got {z.shape[0]}")
-        return step(z, jax.vmap(opt.init)(z), tuner_problem.scenarios.scenarios if scenarios is None else scenarios)
+        if (scenarios is None) != (reference is None):
+            raise ValueError("another set needs its own guard reference (one per scenario), and only it")
+        if scenarios is None:
+            scenarios, reference = tuner_problem.scenarios.scenarios, tuner_problem.reference
+        return step(z, jax.vmap(opt.init)(z), scenarios, jnp.asarray(reference))
 
     return run
 
@@ -148,4 +154,4 @@ def forward_gradient(robot):
 
     problem = PR.build(tuner_config(params=list(FORWARD_NAMES), gradient_mode="forward"), robot, scenarios=tuner_set())
     gradient = jax.jit(problem.gradient)
-    return lambda z: gradient(z, problem.scenarios.scenarios)
+    return lambda z: gradient(z, problem.scenarios.scenarios, problem.reference)

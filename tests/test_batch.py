@@ -79,3 +79,21 @@ def test_evaluation_over_rows_judges_each_scenario_over_its_own_length():
     assert ev.metrics.fell[0, 1] == 0.0 and ev.metrics.fell[0, 0] == 1.0  # the fall lies in the last rows only
     with pytest.raises(ValueError, match="do not fit"):
         B.evaluation_over_rows(batched, 0.01, [121, 50, 80])
+
+
+def test_guarded_is_the_evaluation_with_that_reference():
+    """batch.guarded (the guard added from the metrics, for a reference known after the rollouts:
+    tune.evaluate's) equals evaluation_of given the same reference: the same term and loss."""
+    from test_cost import _trace
+
+    w = cost.LossWeights(guard=30.0)
+    traces = [_trace(n=120, seed=s) for s in range(3)]
+    batched = jax.tree.map(lambda *a: jnp.stack(a), *traces)
+    ref = jnp.asarray([0.5, 1.0, 2.0])
+    plain = jax.vmap(lambda t: B.evaluation_of(t, 0.01, w))(batched)
+    after = B.guarded(plain, ref, w)
+    for j, tr in enumerate(traces):
+        direct = B.evaluation_of(tr, 0.01, w, ref[j])
+        assert float(after.loss[j]) == pytest.approx(float(direct.loss), rel=1e-12)
+        assert float(after.terms["guard"][j]) == pytest.approx(float(direct.terms["guard"]), rel=1e-12)
+        assert float(direct.terms["guard"]) > 0

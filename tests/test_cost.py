@@ -117,8 +117,47 @@ def test_loss_terms_against_hand_computed_values():
     assert float(terms["configuration"]) == pytest.approx(hinge)
     excess = np.log1p(np.exp((0.5 - w.fall_margin) / w.fall_softness))
     assert float(terms["fall"]) == pytest.approx(excess)
+    assert float(terms["guard"]) == 0.0  # no reference: no guard
     total = sum(getattr(w, k) * float(x) for k, x in terms.items())
     assert float(cost.loss(tr, w)) == pytest.approx(total)
+
+
+def test_balance_guard_against_hand_computed_values():
+    """The guard on a trace 0.1 rad off balance for 25 of 100 rows (RMS 0.05 rad) against three
+    references: 0.05 (at the reference: s ln 2), 0.04 (25 % over: about 0.25) and 0.1 (half of it:
+    about 0); it enters the loss at its weight, and is 0 without a reference."""
+    n = 100
+    w = cost.LossWeights(guard=30.0, guard_softness=0.05)
+    tr = _trace(n)._replace(q0=jnp.full(n, -0.5), q0_cmd=jnp.full(n, -0.5).at[:25].set(-0.6),
+                            fallen=jnp.zeros(n, bool))
+    balance = np.sqrt(0.25 * 0.01)  # 0.05 rad
+    s = w.guard_softness
+    for ref in (0.05, 0.04, 0.1):
+        want = s * np.log1p(np.exp((balance / ref - 1.0) / s))
+        terms = cost.loss_terms(tr, w, jnp.asarray(ref))
+        assert float(terms["guard"]) == pytest.approx(want, rel=1e-12)
+        assert float(cost.loss(tr, w, jnp.asarray(ref))) == pytest.approx(float(cost.loss(tr, w)) + w.guard * want)
+    assert float(cost.loss_terms(tr, w, jnp.asarray(0.05))["guard"]) == pytest.approx(s * np.log(2.0))
+    assert float(cost.loss_terms(tr, w, jnp.asarray(0.04))["guard"]) == pytest.approx(0.25, abs=2e-3)
+    assert float(cost.loss_terms(tr, w, jnp.asarray(0.1))["guard"]) < 1e-4
+    # the rows after a fall are left out of the guard's balance as out of the stability term's
+    fallen = tr._replace(q0_cmd=tr.q0_cmd.at[-10:].set(300.0), fallen=jnp.arange(n) >= n - 10)
+    dev = np.sqrt(0.25 * 0.01 * n / (n - 10))
+    want = s * np.log1p(np.exp((dev / 0.05 - 1.0) / s))
+    assert float(cost.loss_terms(fallen, w, jnp.asarray(0.05))["guard"]) == pytest.approx(want, rel=1e-12)
+
+
+def test_balance_guard_gradient_matches_finite_differences():
+    tr = _trace(seed=3)
+    w = cost.LossWeights(guard=30.0)
+    ref = jnp.asarray(float(cost.metrics(tr, DT).balance_rms) * 0.97)  # just past the reference
+    f = lambda q0: cost.loss_terms(tr._replace(q0=q0), w, ref)["guard"]  # noqa: E731
+    g = jax.grad(f)(tr.q0)
+    direction = jnp.asarray(np.random.default_rng(4).normal(size=tr.q0.shape))
+    h = 1e-6
+    fd = (f(tr.q0 + h * direction) - f(tr.q0 - h * direction)) / (2 * h)
+    assert float(g @ direction) == pytest.approx(float(fd), rel=1e-5)
+    assert abs(float(fd)) > 0
 
 
 def test_loss_gradient_is_finite_and_matches_finite_differences():

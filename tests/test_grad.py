@@ -52,28 +52,48 @@ def step_at_points(tuner_problem, tuner_step):
     return {name: (np.asarray(z[i]), grads[i], bool(finite[i]), float(loss[i])) for i, name in enumerate(POINTS)}
 
 
-def _set_loss(problem, c_evaluate, zs):
-    """The set's mean loss at each z, on the C engine (float64: MJX's to ~1e-15)."""
-    theta = np.asarray(T.to_params(jnp.asarray(zs), jnp.asarray(problem.low), jnp.asarray(problem.high)))
-    batch = P.stack([G.with_values(problem.base, problem.names, jnp.asarray(t)) for t in theta])
-    each = [c_evaluate(batch, jax.tree.map(lambda a, i=i: a[i], problem.scenarios.scenarios)).loss
-            for i in range(problem.scenarios.size)]
-    return np.mean(np.stack([np.asarray(v) for v in each]), axis=0)
+def _set_loss(problem, zs):
+    """The set's mean loss at each z: the problem's own forward (its weights and balance guard; the C
+    engine, float64: MJX's to ~1e-15)."""
+    ev = problem.evaluate_batch(jnp.asarray(zs), problem.scenarios.scenarios, problem.reference)
+    return np.asarray(ev.loss)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("point", list(POINTS))
-def test_tuner_step_matches_central_differences(tuner_problem, c_evaluate, step_at_points, point):
+def test_tuner_step_matches_central_differences(tuner_problem, step_at_points, point):
     z, ad, finite, loss = step_at_points[point]
     assert finite
     d = z.size
     eye = FD_STEP * np.eye(d)
-    values = _set_loss(tuner_problem, c_evaluate, np.concatenate([z[None], z + eye, z - eye]))
+    values = _set_loss(tuner_problem, np.concatenate([z[None], z + eye, z - eye]))
     assert values[0] == pytest.approx(loss, rel=1e-9)  # the step's loss is the forward loss
     fd = (values[1:d + 1] - values[d + 1:]) / (2 * FD_STEP)
     floor = FLOOR * np.max(np.abs(fd))
     for name, a, f in zip(tuner_problem.names, ad, fd):
         assert abs(a - f) <= REL_TOL * abs(f) + floor, f"{point}: d/dz[{name}]: tuner {a:.6g} vs FD {f:.6g}"
+
+
+def test_the_guards_reference_is_the_base_gains_balance_on_each_scenario(tuner_problem, c_rollout, robot):
+    """The tuner's Problem holds the loss's balance guard to the base gains' own balance deviation on
+    each training scenario (its host-driven C-engine loop), here against the scan's rollout of the
+    same gains and cost.metrics; and its training loss is guarded (the tuner's search weights)."""
+    from twmm_jax import cost, sim
+
+    assert tuner_problem.reference is not None and tuner_problem.reference.shape == (tuner_problem.scenarios.size,)
+    assert cost.LossWeights(**_config_weights()).guard > 0
+    for j in range(tuner_problem.scenarios.size):
+        sc = jax.tree.map(lambda a, j=j: a[j], tuner_problem.scenarios.scenarios)
+        trace = c_rollout(tuner_problem.base, sc)
+        want = float(cost.metrics(trace, robot.dt * sim.DECIMATION).balance_rms)
+        assert tuner_problem.reference[j] == pytest.approx(want, rel=1e-9)
+        assert want > 0
+
+
+def _config_weights():
+    from conftest import tuner_config
+
+    return tuner_config()["weights"]
 
 
 @pytest.mark.slow
@@ -123,8 +143,9 @@ def test_a_diverged_rollout_is_dropped_from_the_set(tuner_problem, tuner_step, s
     rollout diverge, and the set's gradient is the healthy scenario's."""
     z = _points_z(tuner_problem)
     bad = scenario._replace(human_k=scenario.human_k.at[0].set(jnp.nan))
-    both, _, aux_both, finite_both = _updates(z, tuner_step(z, S.stack([scenario, bad], ["ok", "bad"]).scenarios))
-    alone, _, aux_alone, _ = _updates(z, tuner_step(z, S.stack([scenario, scenario], ["ok", "ok2"]).scenarios))
+    ref = np.full(2, tuner_problem.reference[0])  # the short scenario's (tuner_set's first)
+    both, _, aux_both, finite_both = _updates(z, tuner_step(z, S.stack([scenario, bad], ["ok", "bad"]).scenarios, ref))
+    alone, _, aux_alone, _ = _updates(z, tuner_step(z, S.stack([scenario, scenario], ["ok", "ok2"]).scenarios, ref))
     assert np.all(finite_both)
     assert np.all(np.asarray(aux_both["dropped"]) == 1) and np.all(np.asarray(aux_alone["dropped"]) == 0)
     np.testing.assert_allclose(both, alone, rtol=1e-9, atol=1e-20)

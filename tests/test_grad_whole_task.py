@@ -22,8 +22,6 @@ def check(out_path: str) -> None:
 
     from conftest import tuner_config  # also the suite's precision (float64) and cache set-up
     from tune import problem as PR
-    from twmm_jax import batch as B
-    from twmm_jax import grad as G
     from twmm_jax import human, sim
     from twmm_jax import robot as rb
     from twmm_jax import scenarios as S
@@ -37,18 +35,16 @@ def check(out_path: str) -> None:
     steps = [0.0, 0.01, 0.03]
 
     def candidates(direction):
-        zs = [z0 - s * direction for s in steps]
-        return P.stack([G.with_values(problem.base, problem.names, PR.to_theta(problem, z)) for z in zs])
+        return jnp.stack([z0 - s * direction for s in steps])
 
-    forward = jax.jit(jax.vmap(B.make_set_evaluate(robot, n, engine="c"), in_axes=(0, None)))
-    forward = forward.lower(candidates(jnp.zeros_like(z0)), problem.scenarios.scenarios).compile()
-    g = jax.jit(problem.gradient)(z0, problem.scenarios.scenarios)
+    sc, ref = problem.scenarios.scenarios, problem.reference
+    g = jax.jit(problem.gradient)(z0, sc, ref)
     grad = np.asarray(g.grad)
     finite = bool(g.finite) and bool(np.all(np.isfinite(grad)))
     losses = []
-    if finite and np.linalg.norm(grad) > 0:
+    if finite and np.linalg.norm(grad) > 0:  # the problem's own forward: the C engine (tuner_config's)
         direction = jnp.asarray(grad / np.linalg.norm(grad))
-        losses = [float(x) for x in np.asarray(forward(candidates(direction), problem.scenarios.scenarios).loss)]
+        losses = [float(x) for x in np.asarray(problem.evaluate_batch(candidates(direction), sc, ref).loss)]
     with open(out_path, "w") as f:
         json.dump({"n_steps": n, "paper_steps": sim.n_steps_for(robot, human.duration(human.scenario("paper"))),
                    "finite": finite, "dropped": int(g.dropped), "loss": float(g.loss),

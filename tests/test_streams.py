@@ -64,10 +64,10 @@ def test_the_tuners_forward_in_two_processes_equals_one_on_the_c_engine():
     cfg = tuner_config(horizon=0.02)
     problem = PR.build(cfg, rb.load())
     z = problem.z0[None] + 0.3 * np.random.default_rng(0).normal(size=(3, problem.z0.size))
-    alone = jax.device_get(M.forward_recipe(cfg)(z, problem.scenarios.scenarios))
+    alone = jax.device_get(M.forward_recipe(cfg)(z, problem.scenarios.scenarios, problem.reference))
     run = ST.Streams(M.forward_recipe, (cfg,), streams=2)
     try:
-        split = run(z, problem.scenarios.scenarios)
+        split = run(z, problem.scenarios.scenarios, problem.reference)
     finally:
         run.close()
     np.testing.assert_allclose(split[0], alone[0], rtol=1e-12)

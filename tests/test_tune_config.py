@@ -31,10 +31,29 @@ def test_defaults_resolve_for_cpu_and_gpu():
     assert "q0_weight" not in P.TUNABLE
     # both searches price the balance deviation harder than the loss's own scale (README, "The CPU
     # default", "GPU"); a flag still sets it on either
+    # and guard it against the base gains' (cost.LossWeights.guard, off in the library)
     assert C.defaults(False)["weights"] == C.defaults(True)["weights"] == {**cost.LossWeights()._asdict(),
-                                                                           "balance_scale": 0.02}
-    args = O.parser().parse_args(["--weights.balance_scale", "0.1"])
+                                                                           "balance_scale": 0.02, "guard": 30.0}
+    assert cost.LossWeights().guard == 0.0
+    args = O.parser().parse_args(["--weights.balance_scale", "0.1", "--weights.guard", "0"])
     assert O.configuration(args, gpu=True)["weights"]["balance_scale"] == 0.1
+    assert O.configuration(args, gpu=True)["weights"]["guard"] == 0.0
+
+
+def test_a_saved_configuration_keeps_the_behaviour_it_was_written_with():
+    """A config.toml written before a key existed (here without weights.guard and tune.streams)
+    resolves with that key at its library default (no guard, one stream), not the size's current
+    default: a resumed or re-judged run is the run it was; the keys it has are kept."""
+    import tomli_w
+    import tomllib
+
+    written = C.resolve(C.defaults(False))
+    del written["weights"]["guard"], written["weights"]["guard_softness"], written["tune"]["streams"]
+    written["weights"]["balance_scale"] = 0.05
+    cfg = C.saved(tomllib.loads(tomli_w.dumps(written)))
+    assert cfg["weights"]["guard"] == 0.0 and cfg["weights"]["balance_scale"] == 0.05 and cfg["tune"]["streams"] == 1
+    assert cfg["tune"]["method"] == "cmaes" and cfg["scenarios"] == written["scenarios"]
+    assert C.saved(tomllib.loads(tomli_w.dumps(C.resolve(C.defaults(False))))) == C.resolve(C.defaults(False))
 
 
 def test_file_then_flags_override(tmp_path):

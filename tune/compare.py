@@ -128,7 +128,7 @@ def run(args, rest: list[str]) -> int:
     path = out / COMPARE
     if path.exists():
         with open(path, "rb") as f:
-            before = tomllib.load(f)
+            before = json.loads(json.dumps(_shared(C.saved(tomllib.load(f)))))  # keys added since: as they were
         if before != json.loads(json.dumps(shared)):
             diff = sorted(f"{s}.{k}" for s in shared for k in set(shared[s]) | set(before.get(s, {}))
                           if shared[s].get(k) != before.get(s, {}).get(k))
@@ -233,7 +233,7 @@ def _rescore(out: pathlib.Path, methods: list[str], engine: str):
         best = report.load_best(out / m)
         theta = np.array([best["all_tuned_params"][n] for n in problem.names])
         zs.append(np.asarray(T.to_z(theta, problem.low, problem.high)))
-    ev = jax.device_get(problem.evaluate_batch(np.stack(zs), problem.scenarios.scenarios))
+    ev = jax.device_get(problem.evaluate_batch(np.stack(zs), problem.scenarios.scenarios, problem.reference))
     return float(ev.loss[0]), {m: float(ev.loss[i + 1]) for i, m in enumerate(methods)}, \
         {m: float(ev.metrics.fell[i + 1]) for i, m in enumerate(methods)}
 

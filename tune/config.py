@@ -95,7 +95,13 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # and so did the CPU's once the stability term left a fall's frozen rows out (600eba5): one run each
 # at 3203a97, 0.05 rad gave twice the working gains' balance deviation everywhere, 0.02 rad less
 # than theirs everywhere and more of the force saving on the paper's scenario (README, "The CPU default").
-SEARCH_WEIGHTS = {"balance_scale": 0.02}
+# And both guard the balance (cost.LossWeights.guard): at 0.02 rad alone, the CPU default's search at
+# 62f14b6 still bought the force with it (0.0139 rad against the working gains' 0.0055 on the
+# paper's scenario, a limit cycle in k through the hold: README, "The CPU default"). The guard
+# holds each training scenario's deviation under the base gains' own: 10 % over it costs 3.2, as
+# much as that run's whole force saving on the paper's scenario (17.5 to 1.9 N RMS: 3.1), so a
+# candidate that balances worse than the base ranks behind one that does not.
+SEARCH_WEIGHTS = {"balance_scale": 0.02, "guard": 30.0}
 CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 324, "start_spread": 0.5},
             "weights": SEARCH_WEIGHTS,
             "scenarios": {"names": ["paper"], "n_random": 2, **PARTNERS},
@@ -125,6 +131,20 @@ def defaults(gpu: bool) -> dict[str, Any]:
         "scenarios": {**S.SetSpec()._asdict(), **size["scenarios"]},
         "evaluate": {**held._asdict(), **size["evaluate"]},
     }
+
+
+def library_defaults() -> dict[str, Any]:
+    """Every key at its library default, without a size's overlay (CPU_SIZE, GPU_SIZE)."""
+    return {"tune": dict(TUNE_DEFAULTS), "bounds": {}, "weights": cost.LossWeights()._asdict(),
+            "controller": ctl.Design()._asdict(), "scenarios": S.SetSpec()._asdict(), "evaluate": S.held_out()._asdict()}
+
+
+def saved(raw: dict[str, Any]) -> dict[str, Any]:
+    """A configuration an earlier run wrote (config.toml, compare.toml), resolved. A key it lacks
+    was added to the project after it was written and takes its library default, which keeps the
+    behaviour from before the key existed (weights.guard 0: no balance guard; tune.streams 1), not
+    the size's current default: a resumed or re-judged run is the run it was."""
+    return resolve(merge(library_defaults(), raw))
 
 
 def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -237,5 +257,5 @@ def set_spec(section: dict[str, Any]) -> S.SetSpec:
     return S.SetSpec(**{**section, "names": tuple(section["names"]), "mass_range": tuple(section["mass_range"])})
 
 
-__all__ = ["DEFAULT_BOUNDS", "DEFAULT_PARAMS", "METHODS", "OPTIMIZERS", "SCHEDULES", "defaults", "merge",
-           "resolve", "set_spec"]
+__all__ = ["DEFAULT_BOUNDS", "DEFAULT_PARAMS", "METHODS", "OPTIMIZERS", "SCHEDULES", "defaults", "library_defaults",
+           "merge", "resolve", "saved", "set_spec"]

@@ -50,7 +50,7 @@ def candidates(best: dict[str, Any]):
 
 def load_config(out: pathlib.Path) -> dict[str, Any]:
     with open(out / "config.toml", "rb") as f:
-        return C.resolve(C.merge(C.defaults(False), tomllib.load(f)))
+        return C.saved(tomllib.load(f))
 
 
 def _row(group: str, name: str, engine: str, m, loss, cols) -> dict[str, Any]:
@@ -111,6 +111,21 @@ def _run(robot, cfg, batch, sset, engine: str, seconds: float, traces: bool = Fa
     return jax.device_get(fn(batch, scenarios))
 
 
+BASE_SET = {"paper": "paper", "table-iv": "table_iv"}  # the candidate that is each tune.base
+
+
+def _guarded(ev, base: int, cfg):
+    """Evaluations (candidates x scenarios) with the loss's balance guard against candidate `base`'s
+    balance on each scenario: the training loss's reference (the base gains'), so that the loss
+    column is the loss the run minimised."""
+    import jax
+
+    from twmm_jax import batch as B
+    from twmm_jax import cost
+
+    return jax.device_get(B.guarded(ev, ev.metrics.balance_rms[base][None, :], cost.LossWeights(**cfg["weights"])))
+
+
 # MJX on a CPU runs at about 1 % of the C engine's speed: there, by default, the engine check covers
 # the walk, the stop and the start of the reconfiguration rather than the whole scenario.
 CPU_ENGINE_CHECK_S = 6.0
@@ -167,6 +182,7 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
             ev = B.evaluation_over_rows(tr, robot.dt * sim.DECIMATION,
                                         [sim.n_steps_for(robot, d) // sim.DECIMATION for d in every.durations],
                                         cost.LossWeights(**cfg["weights"]))
+        ev = _guarded(ev, list(cands).index(BASE_SET[cfg["tune"]["base"]]), cfg)
         if "paper" in bucket:  # the figure from the same rollouts: the paper's and the tuned gains
             col = int(np.flatnonzero(groups_of == "paper")[0])
             names = list(cands)
@@ -205,7 +221,8 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
         small = P.stack(list(picked.values()))
         erows = []
         for eng in ("mjx", "c"):
-            e = _run(robot, cfg, small, sets["paper"], eng, seconds)
+            e = _guarded(_run(robot, cfg, small, sets["paper"], eng, seconds), list(picked).index(
+                BASE_SET[cfg["tune"]["base"]]), cfg)
             for i, name in enumerate(picked):
                 erows.append(_row("paper", name, eng, jax.tree.map(lambda a, i=i: a[i], e.metrics), e.loss[i],
                                   np.ones(1, bool)))

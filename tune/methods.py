@@ -45,10 +45,10 @@ def iterations_for(method: str, t: dict[str, Any], d: int, n_scenarios: int) -> 
 def step_fn(problem: Problem, opt: optax.GradientTransformation):
     """One optimiser step of one start over a stacked scenario set: the problem's gradient
     (twmm_jax.grad over the set), then the update; a gradient that no scenario gives finitely skips
-    the update. Vmap it over starts with the set unbatched: in_axes=(0, 0, None)."""
+    the update. Vmap it over starts with the set and its reference unbatched: in_axes=(0, 0, None, None)."""
 
-    def step(z, opt_state, scenarios):
-        g = problem.gradient(z, scenarios)
+    def step(z, opt_state, scenarios, reference):
+        g = problem.gradient(z, scenarios, reference)
         grad = jnp.where(g.finite, g.grad, 0.0)
         updates, new_state = opt.update(grad, opt_state, z)
         new_state = jax.tree.map(lambda a, b: jnp.where(g.finite, a, b), new_state, opt_state)
@@ -65,7 +65,7 @@ class Gradient:
         self.opt = make_optimizer(t)
         self.t = t
         self.sharding = sharding
-        self.step = jax.jit(jax.vmap(step_fn(problem, self.opt), in_axes=(0, 0, None)))
+        self.step = jax.jit(jax.vmap(step_fn(problem, self.opt), in_axes=(0, 0, None, None)))
         self.problem = problem
 
     def init(self, rng: np.random.Generator) -> dict[str, Any]:
@@ -79,7 +79,7 @@ class Gradient:
         z, opt_state = state["z"], state["opt_state"]
         if self.sharding is not None:
             z, opt_state = jax.device_put((z, opt_state), self.sharding)
-        result = self.step(z, opt_state, self.problem.scenarios.scenarios)
+        result = self.step(z, opt_state, self.problem.scenarios.scenarios, self.problem.reference)
         new_z, new_opt, loss, aux, gnorm, finite = jax.device_get(result)
         evaluated = np.asarray(jax.device_get(z))
         return {"z": np.asarray(new_z), "opt_state": new_opt}, evaluated, loss, aux, gnorm, finite
@@ -111,24 +111,25 @@ class _BlackBox:
         zj = jnp.asarray(z, jnp.result_type(float))
         if self.sharding is not None:
             zj = jax.device_put(zj, self.sharding)
-        loss, aux = self.fwd(zj, self.problem.scenarios.scenarios)
+        loss, aux = self.fwd(zj, self.problem.scenarios.scenarios, self.problem.reference)
         finite = np.isfinite(loss)
         return loss, aux, np.full(z.shape[0], np.nan), finite
 
 
 def forward_recipe(cfg: dict[str, Any]):
-    """The black-box methods' forward (z batch, scenarios) -> (loss, aux) of a resolved
+    """The black-box methods' forward (z batch, scenarios, reference) -> (loss, aux) of a resolved
     configuration, built anew (in each of twmm_jax.streams' processes)."""
     from twmm_jax import robot as rb
 
-    return _forward(PR.build(cfg, rb.load()))
+    return _forward(PR.build(cfg, rb.load(), with_reference=False))  # the reference: an argument
 
 
 def _forward(problem: Problem):
-    """The forward (z batch, scenarios) -> (loss, aux) of a problem in numpy: the loss over the set
-    and what the history records, for each candidate (problem.evaluate_batch, the problem's engine)."""
-    def forward(z, scenarios):
-        ev = jax.device_get(problem.evaluate_batch(z, scenarios))
+    """The forward (z batch, scenarios, reference) -> (loss, aux) of a problem in numpy: the loss
+    over the set and what the history records, for each candidate (problem.evaluate_batch, the
+    problem's engine)."""
+    def forward(z, scenarios, reference):
+        ev = jax.device_get(problem.evaluate_batch(z, scenarios, reference))
         return np.asarray(ev.loss), {**PR.record(ev), "dropped": np.zeros(np.shape(ev.loss), np.int32)}
 
     return forward

@@ -140,7 +140,7 @@ def run(args) -> int:
         if not (out / CONFIG).exists():
             raise ValueError(f"{out} has no {CONFIG}: not a tuning run to resume")
         with open(out / CONFIG, "rb") as f:
-            cfg = C.resolve(C.merge(C.defaults(False), tomllib.load(f)))
+            cfg = C.saved(tomllib.load(f))
         state = CK.load(out)
     else:
         if not args.out:

@@ -60,7 +60,7 @@ def table(factor: float = 3.0, names=None, gpu: bool | None = None):
     problem = PR.build(cfg, rb.load())
     labels, thetas = one_at_a_time(names, problem.base, problem.low, problem.high, factor)
     z = T.to_z(thetas, problem.low, problem.high)
-    ev = jax.device_get(problem.evaluate_batch(jnp.asarray(z), problem.scenarios.scenarios))
+    ev = jax.device_get(problem.evaluate_batch(jnp.asarray(z), problem.scenarios.scenarios, problem.reference))
     rec = PR.record(ev)
     df = pd.DataFrame(labels, columns=["param", "factor", "value"])
     df["loss"] = np.asarray(ev.loss)

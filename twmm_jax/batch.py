@@ -34,20 +34,24 @@ def make_evaluate(
     robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, weights: cost.LossWeights = cost.LossWeights(),
     *, engine: str = "mjx", design: ctl.Design = ctl.Design(), **rollout_kw,
 ) -> Callable[[P.Params, human.Scenario], Evaluation]:
-    """A pure evaluate(params, scenario) -> Evaluation: a rollout reduced to its metrics and loss."""
+    """A pure evaluate(params, scenario, state0=None, reference=None) -> Evaluation: a rollout
+    reduced to its metrics and loss (reference: the balance the loss's guard holds it under, as
+    cost.loss_terms)."""
     rollout = sim.make_rollout(robot, n_steps, decimation, engine=engine, controller=ctl.make(robot, design), **rollout_kw)
     dt = robot.dt * decimation
 
-    def evaluate(params: P.Params, sc: human.Scenario, state0: Any = None) -> Evaluation:
-        return evaluation_of(rollout(params, sc, state0), dt, weights)
+    def evaluate(params: P.Params, sc: human.Scenario, state0: Any = None, reference: Any = None) -> Evaluation:
+        return evaluation_of(rollout(params, sc, state0), dt, weights, reference)
 
     evaluate.engine = rollout.engine
     return evaluate
 
 
-def evaluation_of(trace: sim.Trace, dt: float, weights: cost.LossWeights = cost.LossWeights()) -> Evaluation:
-    """A rollout's trace (rows dt apart) reduced to its metrics, loss and loss terms."""
-    terms = cost.loss_terms(trace, weights)
+def evaluation_of(trace: sim.Trace, dt: float, weights: cost.LossWeights = cost.LossWeights(),
+                  reference: Any = None) -> Evaluation:
+    """A rollout's trace (rows dt apart) reduced to its metrics, loss and loss terms (reference:
+    as cost.loss_terms)."""
+    terms = cost.loss_terms(trace, weights, reference)
     return Evaluation(metrics=cost.metrics(trace, dt), loss=cost.combine(terms, weights), terms=terms)
 
 
@@ -73,6 +77,16 @@ def evaluation_over_rows(trace: sim.Trace, dt: float, rows, weights: cost.LossWe
     return out
 
 
+def guarded(ev: Evaluation, reference: Any, weights: cost.LossWeights = cost.LossWeights()) -> Evaluation:
+    """ev (of any batch shape) with its guard term and loss for `reference` (broadcast against
+    ev's balance_rms: per scenario on its last axis), from its metrics alone: what evaluation_of
+    gives with that reference, for a reference known only after the rollouts (tune.evaluate's:
+    the base gains' on the same scenarios)."""
+    guard = cost.balance_guard(jnp.asarray(ev.metrics.balance_rms), reference, weights)
+    loss = ev.loss + weights.guard * (guard - ev.terms["guard"])
+    return ev._replace(loss=loss, terms={**ev.terms, "guard": guard})
+
+
 # Over a scenario set: the worst case for the extremes, the mean for everything else.
 WORST = ("force_peak", "balance_max", "lean_max", "fell", "diverged", "settle_time")
 BEST = ("fall_margin",)
@@ -91,40 +105,62 @@ def aggregate(ev: Evaluation) -> Evaluation:
 def make_set_evaluate(
     robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, weights: cost.LossWeights = cost.LossWeights(),
     **kw,
-) -> Callable[[P.Params, human.Scenario], Evaluation]:
-    """evaluate(params, scenarios): make_evaluate's over a stacked scenario set, then aggregate()."""
+) -> Callable[..., Evaluation]:
+    """evaluate(params, scenarios, reference=None): make_evaluate's over a stacked scenario set
+    (reference: None, or one per scenario), then aggregate()."""
     one = make_evaluate(robot, n_steps, decimation, weights, **kw)
 
-    def evaluate(params: P.Params, scenarios: human.Scenario) -> Evaluation:
-        return aggregate(jax.vmap(one, in_axes=(None, 0))(params, scenarios))
+    def evaluate(params: P.Params, scenarios: human.Scenario, reference: Any = None) -> Evaluation:
+        each = jax.vmap(lambda sc, ref: one(params, sc, None, ref))(scenarios, reference)
+        return aggregate(each)
 
     evaluate.engine = one.engine
+    return evaluate
+
+
+def make_evaluate_batch(
+    robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, weights: cost.LossWeights = cost.LossWeights(),
+    *, engine: str = "mjx", design: ctl.Design = ctl.Design(),
+) -> Callable[..., Evaluation]:
+    """evaluate(params, scenarios, reference=None) -> Evaluation with leading axes (B, S): each of a
+    batch of B Params (leading axis B) on each of a stacked set of S scenarios (reference: None, or
+    one per scenario, as cost.loss_terms).
+
+    On MuJoCo's C engine its B x S rollouts run in one host-driven loop (twmm_jax.c_loop, 1.4 to 1.7
+    times as fast a step on the 2-core CPU as the callback inside XLA's loop) and are reduced in one
+    jitted call; on MJX it is make_evaluate jitted and vmapped twice. Not traceable on the C engine
+    (call it from Python).
+    """
+    dt = robot.dt * decimation
+    if engine != "c":
+        one = make_evaluate(robot, n_steps, decimation, weights, engine=engine, design=design)
+        fn = jax.jit(jax.vmap(lambda p, scs, refs: jax.vmap(lambda sc, ref: one(p, sc, None, ref))(scs, refs),
+                              in_axes=(0, None, None)))
+        return lambda params, scenarios, reference=None: fn(params, scenarios, reference)
+    from twmm_jax import c_loop
+
+    run = c_loop.make_batch_rollout(robot, n_steps, decimation, controller=ctl.make(robot, design))
+    reduce = jax.jit(jax.vmap(lambda tr, refs: jax.vmap(lambda t, ref: evaluation_of(t, dt, weights, ref))(tr, refs),
+                              in_axes=(0, None)))
+
+    def evaluate(params: P.Params, scenarios: human.Scenario, reference: Any = None) -> Evaluation:
+        P.batch_size(params)  # a one-line error for a bad batch
+        return reduce(c_loop.over_set(run, params, scenarios), reference)
+
     return evaluate
 
 
 def make_set_evaluate_batch(
     robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, weights: cost.LossWeights = cost.LossWeights(),
     *, engine: str = "mjx", design: ctl.Design = ctl.Design(),
-) -> Callable[[P.Params, human.Scenario], Evaluation]:
-    """evaluate(params, scenarios) -> Evaluation with a leading axis B: make_set_evaluate's for each
-    of a batch of B Params (leading axis B) over one stacked scenario set.
+) -> Callable[..., Evaluation]:
+    """evaluate(params, scenarios, reference=None) -> Evaluation with a leading axis B:
+    make_evaluate_batch's aggregated over the scenario set, make_set_evaluate's for each of the B."""
+    each = make_evaluate_batch(robot, n_steps, decimation, weights, engine=engine, design=design)
+    reduce = jax.jit(jax.vmap(aggregate))
 
-    On MuJoCo's C engine its B x S rollouts run in one host-driven loop (twmm_jax.c_loop, 1.4 to 1.7
-    times as fast a step on the 2-core CPU as the callback inside XLA's loop) and are reduced in one jitted call; on
-    MJX it is make_set_evaluate jitted and vmapped. Not traceable on the C engine (call it from Python).
-    """
-    if engine != "c":
-        return jax.jit(jax.vmap(make_set_evaluate(robot, n_steps, decimation, weights, engine=engine, design=design),
-                                in_axes=(0, None)))
-    from twmm_jax import c_loop
-
-    run = c_loop.make_batch_rollout(robot, n_steps, decimation, controller=ctl.make(robot, design))
-    dt = robot.dt * decimation
-    reduce = jax.jit(jax.vmap(lambda tr: aggregate(jax.vmap(lambda t: evaluation_of(t, dt, weights))(tr))))
-
-    def evaluate(params: P.Params, scenarios: human.Scenario) -> Evaluation:
-        P.batch_size(params)  # a one-line error for a bad batch
-        return reduce(c_loop.over_set(run, params, scenarios))
+    def evaluate(params: P.Params, scenarios: human.Scenario, reference: Any = None) -> Evaluation:
+        return reduce(each(params, scenarios, reference))
 
     return evaluate
 
@@ -190,4 +226,4 @@ class Batched:
         return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
-__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "evaluation_over_rows", "make_evaluate", "make_set_evaluate", "make_set_evaluate_batch", "pad"]
+__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "evaluation_over_rows", "guarded", "make_evaluate", "make_evaluate_batch", "make_set_evaluate", "make_set_evaluate_batch", "pad"]

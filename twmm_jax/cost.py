@@ -17,6 +17,12 @@ ran to hundreds of rad in one search's fallen candidate), so they say nothing ab
 balanced. A fall is counted and penalised by itself (`fell`, the loss's fall term).
 
 The lean (|q0| from upright) is still reported (lean_rms, lean_max).
+
+The loss may also guard the balance against a reference (`loss_terms(..., reference)`, weighted by
+LossWeights.guard): a smooth hinge on the balance deviation's relative excess over the reference's,
+the base gains' on the same scenario (tune/problem.py computes it). The stability term prices the
+deviation at a rate; the guard makes "no worse than the gains we start from" a near-constraint,
+which a rate cannot be without drowning the burden.
 """
 from __future__ import annotations
 
@@ -122,23 +128,45 @@ class LossWeights(NamedTuple):
     # reconfiguring (a ratio of ~0.8) then costs ~6, more than the force it saves (~14 N RMS: ~3).
     configuration_target: float = 0.5
     configuration_softness: float = 0.05
+    # The balance guard: the balance deviation may not grow past a reference's, the base gains' on the
+    # same scenario (the tuner's Problem computes it; without one the term is 0). The term is a smooth
+    # hinge of the relative excess, ~max(0, balance_rms / reference - 1), guard_softness wide. 0: off
+    # (the library's default); the tuner's searches turn it on (tune.config.SEARCH_WEIGHTS says why).
+    guard: float = 0.0
+    guard_softness: float = 0.05
 
 
-def loss_terms(trace: Trace, weights: LossWeights = LossWeights()) -> dict[str, jax.Array]:
-    """The loss's terms, each smooth in the trace (no hard max where a gradient must pass)."""
+def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: jax.Array | None = None
+               ) -> dict[str, jax.Array]:
+    """The loss's terms, each smooth in the trace (no hard max where a gradient must pass).
+
+    reference: the balance deviation (RMS, rad, as Metrics.balance_rms) that the guard term holds
+    this trace's under (the base gains' on the same scenario); None: the guard term is 0."""
     f = trace.f_hum[:, :2]
     f2 = jnp.sum(f * f, axis=1)
     burden = _safe_sqrt(jnp.mean(f2)) / weights.force_scale
     peak = _smooth_max(_safe_sqrt(f2), 1.0 / weights.peak_softness) / weights.peak_scale
     dev = trace.q0 - trace.q0_cmd
     upright = _upright(trace)  # as metrics: a fallen rollout's frozen rows are the fall term's
-    stability = (_safe_sqrt(_mean_over(dev * dev, upright)) / weights.balance_scale
-                 + _safe_sqrt(_mean_over(trace.q0_dot**2, upright)) / weights.rate_scale)
+    balance = _safe_sqrt(_mean_over(dev * dev, upright))
+    stability = balance / weights.balance_scale + _safe_sqrt(_mean_over(trace.q0_dot**2, upright)) / weights.rate_scale
     ratio = trace.manipulability[-1] / _moving_v(trace, weights.v_power)
     configuration = jax.nn.softplus((ratio - weights.configuration_target) / weights.configuration_softness)
     excess = jax.nn.softplus((jnp.abs(trace.q0) - weights.fall_margin) / weights.fall_softness)
     fall = jnp.mean(excess) + trace.fallen[-1].astype(trace.q0.dtype)  # the flag: a constant penalty
-    return {"burden": burden, "peak": peak, "stability": stability, "configuration": configuration, "fall": fall}
+    return {"burden": burden, "peak": peak, "stability": stability, "configuration": configuration, "fall": fall,
+            "guard": balance_guard(balance, reference, weights)}
+
+
+def balance_guard(balance: jax.Array, reference: jax.Array | None, weights: LossWeights = LossWeights()) -> jax.Array:
+    """The guard term: s softplus((balance / reference - 1) / s), s = guard_softness: about the
+    relative excess of the balance deviation over the reference's where it is larger, s ln 2 at the
+    reference, near 0 below it; 0 without a reference."""
+    if reference is None:
+        return jnp.zeros_like(balance)
+    s = weights.guard_softness
+    ref = jnp.maximum(jnp.asarray(reference, balance.dtype), jnp.finfo(balance.dtype).tiny)
+    return s * jax.nn.softplus((balance / ref - 1.0) / s)
 
 
 def combine(terms: dict[str, jax.Array], weights: LossWeights = LossWeights()) -> jax.Array:
@@ -146,9 +174,9 @@ def combine(terms: dict[str, jax.Array], weights: LossWeights = LossWeights()) -
     return sum(getattr(weights, name) * value for name, value in terms.items())
 
 
-def loss(trace: Trace, weights: LossWeights = LossWeights()) -> jax.Array:
-    """The scalar loss: weighted burden + stability + configuration + fall terms."""
-    return combine(loss_terms(trace, weights), weights)
+def loss(trace: Trace, weights: LossWeights = LossWeights(), reference: jax.Array | None = None) -> jax.Array:
+    """The scalar loss: weighted burden + stability + configuration + fall (+ guard) terms."""
+    return combine(loss_terms(trace, weights, reference), weights)
 
 
 def _moving_v(trace: Trace, power: float) -> jax.Array:
@@ -187,4 +215,4 @@ def _smooth_max(x: jax.Array, sharpness: jax.Array) -> jax.Array:
     return jax.nn.logsumexp(sharpness * x) / sharpness
 
 
-__all__ = ["LossWeights", "Metrics", "SETTLED_RATE", "combine", "loss", "loss_terms", "metrics", "settle_time", "stop_time"]
+__all__ = ["LossWeights", "Metrics", "SETTLED_RATE", "balance_guard", "combine", "loss", "loss_terms", "metrics", "settle_time", "stop_time"]

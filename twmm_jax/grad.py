@@ -6,6 +6,7 @@ parameter, no memory per step).
     loss = grad.make_loss(robot, n_steps, names)                   # one scenario: (value, Evaluation)
     gradient = jax.jit(grad.make_gradient(loss, "reverse"))
     g = gradient(theta, base, scenarios)                           # scenarios: a stacked set (axis S)
+    g = gradient(theta, base, scenarios, reference)                # with the guard's reference, one per scenario
 
 The gradient of a set is the mean of its scenarios' gradients. A scenario whose gradient is not
 finite (a diverged rollout, an overflow) is left out of that mean rather than poisoning it, and
@@ -67,13 +68,14 @@ def make_loss(
     weights: cost.LossWeights = cost.LossWeights(), design: ctl.Design = ctl.Design(), checkpoint: bool = True,
     truncate_every: int | None = None,
 ) -> Callable[[jax.Array, P.Params, human.Scenario], tuple[jax.Array, B.Evaluation]]:
-    """loss(theta, base, scenario) -> (loss, Evaluation) of one MJX rollout, the tunable fields set to theta."""
+    """loss(theta, base, scenario, reference=None) -> (loss, Evaluation) of one MJX rollout, the
+    tunable fields set to theta (reference: the balance the loss's guard holds it under, cost.loss_terms)."""
     names = check_tunable(names)
     evaluate = B.make_evaluate(robot, n_steps, decimation, weights, engine="mjx", design=design,
                                checkpoint=checkpoint, truncate_every=truncate_every)
 
-    def loss(theta: jax.Array, base: P.Params, sc: human.Scenario) -> tuple[jax.Array, B.Evaluation]:
-        ev = evaluate(with_values(base, names, theta), sc)
+    def loss(theta: jax.Array, base: P.Params, sc: human.Scenario, reference=None) -> tuple[jax.Array, B.Evaluation]:
+        ev = evaluate(with_values(base, names, theta), sc, None, reference)
         return ev.loss, ev
 
     return loss
@@ -81,8 +83,8 @@ def make_loss(
 
 def set_loss(loss: Callable) -> Callable[[jax.Array, P.Params, human.Scenario], jax.Array]:
     """The scalar mean of `loss` over a stacked scenario set (what make_gradient differentiates)."""
-    def value(theta, base, scenarios):
-        losses, _ = jax.vmap(loss, in_axes=(None, None, 0))(theta, base, scenarios)
+    def value(theta, base, scenarios, reference=None):
+        losses, _ = jax.vmap(lambda sc, ref: loss(theta, base, *_with(sc, ref)))(scenarios, reference)
         return jnp.mean(losses)
 
     return value
@@ -94,23 +96,28 @@ def make_gradient(loss: Callable, mode: str = "reverse") -> Callable[[jax.Array,
     if mode not in MODES:
         raise ValueError(f"unknown gradient mode {mode!r}; known: {', '.join(MODES)}")
 
-    def one(theta, base, sc):
+    def one(theta, base, sc, ref):
+        f = lambda th: loss(th, base, *_with(sc, ref))  # noqa: E731
         if mode == "reverse":
-            (value, ev), g = jax.value_and_grad(loss, has_aux=True)(theta, base, sc)
+            (value, ev), g = jax.value_and_grad(f, has_aux=True)(theta)
         else:
-            f = lambda th: loss(th, base, sc)  # noqa: E731
             basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
             (value, ev), (g, _) = jax.vmap(lambda v: jax.jvp(f, (theta,), (v,)), out_axes=(None, 0))(basis)
         return value, g, ev
 
-    def gradient(theta, base, scenarios) -> Gradient:
-        values, grads, evs = jax.vmap(one, in_axes=(None, None, 0))(theta, base, scenarios)
+    def gradient(theta, base, scenarios, reference=None) -> Gradient:
+        values, grads, evs = jax.vmap(one, in_axes=(None, None, 0, 0))(theta, base, scenarios, reference)
         ok = jnp.all(jnp.isfinite(grads), axis=1) & jnp.isfinite(values)
         n_ok = jnp.sum(ok)
         g = jnp.sum(jnp.where(ok[:, None], grads, 0.0), axis=0) / jnp.maximum(n_ok, 1)
         return Gradient(loss=jnp.mean(values), grad=g, finite=n_ok > 0, dropped=jnp.sum(~ok), evaluation=B.aggregate(evs))
 
     return gradient
+
+
+def _with(sc, ref) -> tuple:
+    """A loss's scenario arguments: (sc,) without a reference (the loss's own default), else (sc, ref)."""
+    return (sc,) if ref is None else (sc, ref)
 
 
 __all__ = ["Gradient", "MODES", "check_tunable", "make_gradient", "make_loss", "set_loss", "values_of", "with_values"]
