@@ -86,7 +86,10 @@ TUNE_DEFAULTS: dict[str, Any] = {
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
 PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # The CPU's size: CMA-ES on MuJoCo's C engine over the paper's whole scenario with two randomised
-# partners, 9 generations of 12; judged by tune.evaluate on the whole scenario and held-out sets.
+# partners, 7 generations of 12; judged by tune.evaluate on the whole scenario and held-out sets.
+# Seven, not the nine before the balance guard: with the guard's reference rollouts (about 1.5
+# minutes to the first generation) nine took 17.6 minutes in one of this 2-core machine's slow hours
+# (86 s a generation against 66 in a fast one); seven fit the 15 asked there (README, "The CPU default").
 # The whole scenario, not its first 20 s: gains tuned on 20 s fell after them (at 26.9 s on the
 # paper's scenario; README, "The CPU default"). MJX's gradient on this CPU runs at ~1 % of the C
 # engine's speed (README, "Tuning").
@@ -102,7 +105,7 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # much as that run's whole force saving on the paper's scenario (17.5 to 1.9 N RMS: 3.1), so a
 # candidate that balances worse than the base ranks behind one that does not.
 SEARCH_WEIGHTS = {"balance_scale": 0.02, "guard": 30.0}
-CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 324, "start_spread": 0.5},
+CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 7 * 12 * 3, "start_spread": 0.5},
             "weights": SEARCH_WEIGHTS,
             "scenarios": {"names": ["paper"], "n_random": 2, **PARTNERS},
             "evaluate": {"n_random": 2}}

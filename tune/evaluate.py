@@ -292,12 +292,12 @@ def _buckets(sets) -> list[tuple[str, ...]]:
 
 def format_table(df) -> str:
     head = (f"{'group':<9}{'params':<19}{'n':>3}{'RMS|F| N':>9}{'vs paper':>9}{'upright':>9}{'peak N':>8}"
-            f"{'balance':>8}{'margin':>7}{'falls':>6}{'V end/mv':>9}{'settle s':>9}{'loss':>8}")
+            f"{'balance':>8}{'margin':>7}{'falls':>6}{'V end/mv':>9}{'settle s':>9}{'loss':>10}")
     lines = [head]
     for r in df.itertuples():
         lines.append(f"{r.group:<9}{r.params:<19}{r.scenarios:>3}{r.force_rms:>9.3f}{r.burden_vs_paper:>+9.0%}"
                      f"{r.burden_vs_paper_upright:>+9.0%}{r.force_peak:>8.1f}{r.balance_rms:>8.3f}"
-                     f"{r.fall_margin:>7.2f}{r.falls:>6}{r.v_ratio:>9.3f}{r.settle_time:>9.2f}{r.loss:>8.3f}")
+                     f"{r.fall_margin:>7.2f}{r.falls:>6}{r.v_ratio:>9.3f}{r.settle_time:>9.2f}{r.loss:>10.3f}")
     return "\n".join(lines)
 
 
