@@ -1,11 +1,12 @@
 """c_loop.py: the host-driven C-engine loop gives the trace of the rollout that runs inside XLA
-(sim.make_rollout(engine="c"), the suite's c_rollout), item by item, falls included."""
+(sim.make_rollout(engine="c"), the suite's c_rollout), item by item, falls included; and so does
+the tuner's guard reference computed through it."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import SHORT_STEPS
+from conftest import SHORT_STEPS, tuner_config
 from twmm_jax import c_loop
 from twmm_jax.control import params as P
 
@@ -61,3 +62,20 @@ def test_over_set_pairs_each_candidate_with_each_scenario():
     np.testing.assert_array_equal(out["gain"], [[10.0] * 3, [20.0] * 3])
     np.testing.assert_array_equal(out["mass"], [[1.0, 2.0, 3.0]] * 2)
     np.testing.assert_array_equal(out["path"][1, 2], [4.0, 5.0])
+
+
+def test_the_tuners_guard_reference_is_the_base_gains_balance_on_each_scenario(tuner_problem, c_rollout, robot):
+    """The tuner's Problem holds the loss's balance guard to the base gains' own balance deviation on
+    each training scenario, computed through this loop; here against the scan's rollout of the same
+    gains (c_rollout) and cost.metrics; and its training loss is guarded (the tuner's search weights)."""
+    from twmm_jax import cost, sim
+
+    assert tuner_problem.reference is not None and tuner_problem.reference.shape == (tuner_problem.scenarios.size,)
+    assert cost.LossWeights(**tuner_config()["weights"]).guard > 0
+    for j in range(tuner_problem.scenarios.size):
+        sc = jax.tree.map(lambda a, j=j: a[j], tuner_problem.scenarios.scenarios)
+        trace = c_rollout(tuner_problem.base, sc)
+        want = float(cost.metrics(trace, robot.dt * sim.DECIMATION).balance_rms)
+        assert tuner_problem.reference[j] == pytest.approx(want, rel=1e-9)
+        assert want > 0
+

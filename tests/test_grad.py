@@ -74,28 +74,6 @@ def test_tuner_step_matches_central_differences(tuner_problem, step_at_points, p
         assert abs(a - f) <= REL_TOL * abs(f) + floor, f"{point}: d/dz[{name}]: tuner {a:.6g} vs FD {f:.6g}"
 
 
-def test_the_guards_reference_is_the_base_gains_balance_on_each_scenario(tuner_problem, c_rollout, robot):
-    """The tuner's Problem holds the loss's balance guard to the base gains' own balance deviation on
-    each training scenario (its host-driven C-engine loop), here against the scan's rollout of the
-    same gains and cost.metrics; and its training loss is guarded (the tuner's search weights)."""
-    from twmm_jax import cost, sim
-
-    assert tuner_problem.reference is not None and tuner_problem.reference.shape == (tuner_problem.scenarios.size,)
-    assert cost.LossWeights(**_config_weights()).guard > 0
-    for j in range(tuner_problem.scenarios.size):
-        sc = jax.tree.map(lambda a, j=j: a[j], tuner_problem.scenarios.scenarios)
-        trace = c_rollout(tuner_problem.base, sc)
-        want = float(cost.metrics(trace, robot.dt * sim.DECIMATION).balance_rms)
-        assert tuner_problem.reference[j] == pytest.approx(want, rel=1e-9)
-        assert want > 0
-
-
-def _config_weights():
-    from conftest import tuner_config
-
-    return tuner_config()["weights"]
-
-
 @pytest.mark.slow
 def test_every_tunable_parameter_has_a_gradient(tuner_problem, step_at_points):
     """At the paper's defaults every tunable parameter, the default set's and the rest, moves the

@@ -150,21 +150,6 @@ def make_evaluate_batch(
     return evaluate
 
 
-def make_set_evaluate_batch(
-    robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, weights: cost.LossWeights = cost.LossWeights(),
-    *, engine: str = "mjx", design: ctl.Design = ctl.Design(),
-) -> Callable[..., Evaluation]:
-    """evaluate(params, scenarios, reference=None) -> Evaluation with a leading axis B:
-    make_evaluate_batch's aggregated over the scenario set, make_set_evaluate's for each of the B."""
-    each = make_evaluate_batch(robot, n_steps, decimation, weights, engine=engine, design=design)
-    reduce = jax.jit(jax.vmap(aggregate))
-
-    def evaluate(params: P.Params, scenarios: human.Scenario, reference: Any = None) -> Evaluation:
-        return reduce(each(params, scenarios, reference))
-
-    return evaluate
-
-
 def pad(tree, size: int):
     """Pad every leaf's leading axis to `size` by repeating its last row."""
     def grow(a):
@@ -226,4 +211,4 @@ class Batched:
         return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
-__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "evaluation_over_rows", "guarded", "make_evaluate", "make_evaluate_batch", "make_set_evaluate", "make_set_evaluate_batch", "pad"]
+__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "evaluation_over_rows", "guarded", "make_evaluate", "make_evaluate_batch", "make_set_evaluate", "pad"]
