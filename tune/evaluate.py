@@ -79,36 +79,33 @@ def _upright_change(m, i: int, paper: int, cols) -> dict[str, Any]:
     return {"upright": int(both.sum()), "burden_vs_paper_upright": change}
 
 
-def _run(robot, cfg, batch, sset, engine: str, seconds: float, traces: bool = False):
-    """Evaluations (candidates x scenarios) of one scenario set on one engine over `seconds`, and
-    with `traces` the rollouts' traces too."""
+def _traces(robot, cfg, batch, sset, engine: str, seconds: float):
+    """The rollouts' traces (candidates x scenarios) of one scenario set on one engine over `seconds`."""
     import jax
     import jax.numpy as jnp
 
-    from twmm_jax import batch as B
-    from twmm_jax import cost, sim
+    from twmm_jax import sim
     from twmm_jax.control import controller as ctl
 
     n_steps = sim.n_steps_for(robot, seconds)
     controller = ctl.make(robot, ctl.Design(**cfg["controller"]))
-    weights = cost.LossWeights(**cfg["weights"])
-    dt = robot.dt * sim.DECIMATION
     scenarios = jax.tree.map(jnp.asarray, sset.scenarios)
     if engine == "c":  # every (candidate, scenario) in one host-driven loop (twmm_jax.c_loop)
         from twmm_jax import c_loop
 
-        trace = c_loop.over_set(c_loop.make_batch_rollout(robot, n_steps, controller=controller), batch, scenarios)
-        ev = jax.device_get(jax.jit(jax.vmap(jax.vmap(lambda t: B.evaluation_of(t, dt, weights))))(trace))
-        return (ev, trace) if traces else ev
+        return c_loop.over_set(c_loop.make_batch_rollout(robot, n_steps, controller=controller), batch, scenarios)
     rollout = sim.make_rollout(robot, n_steps, engine=engine, controller=controller)
+    return jax.device_get(jax.jit(jax.vmap(jax.vmap(rollout, in_axes=(None, 0)), in_axes=(0, None)))(batch, scenarios))
 
-    def one(params, sc):
-        trace = rollout(params, sc)
-        ev = B.evaluation_of(trace, dt, weights)
-        return (ev, trace) if traces else ev
 
-    fn = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
-    return jax.device_get(fn(batch, scenarios))
+def _run(robot, cfg, batch, sset, engine: str, seconds: float):
+    """Evaluations (candidates x scenarios) of one scenario set on one engine over `seconds`."""
+    from twmm_jax import batch as B
+    from twmm_jax import cost, sim
+
+    tr = _traces(robot, cfg, batch, sset, engine, seconds)
+    return B.evaluation_over_rows(tr, robot.dt * sim.DECIMATION, [tr.t.shape[2]] * tr.t.shape[1],
+                                  cost.LossWeights(**cfg["weights"]))
 
 
 BASE_SET = {"paper": "paper", "table-iv": "table_iv"}  # the candidate that is each tune.base
@@ -177,11 +174,11 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
         own = [sets[grp].durations[i] for grp in bucket for i in range(sets[grp].size)]
         every = S.stack(items, [f"{grp}:{label}" for grp, label in labels], durations=own)
         groups_of = np.array([grp for grp, _ in labels])
-        ev, tr = _run(robot, cfg, batch, every, engine, horizon or every.duration, traces=True)
-        if not horizon:
-            ev = B.evaluation_over_rows(tr, robot.dt * sim.DECIMATION,
-                                        [sim.n_steps_for(robot, d) // sim.DECIMATION for d in every.durations],
-                                        cost.LossWeights(**cfg["weights"]))
+        tr = _traces(robot, cfg, batch, every, engine, horizon or every.duration)
+        # each scenario over its own length (a batch runs to its longest), or all over the horizon
+        own_rows = [tr.t.shape[2]] * every.size if horizon else [
+            sim.n_steps_for(robot, d) // sim.DECIMATION for d in every.durations]
+        ev = B.evaluation_over_rows(tr, robot.dt * sim.DECIMATION, own_rows, cost.LossWeights(**cfg["weights"]))
         ev = _guarded(ev, list(cands).index(BASE_SET[cfg["tune"]["base"]]), cfg)
         if "paper" in bucket:  # the figure from the same rollouts: the paper's and the tuned gains
             col = int(np.flatnonzero(groups_of == "paper")[0])
