@@ -1,6 +1,6 @@
-"""The oracle's gains (best.json, tuned on the judged sets themselves) on sets none of its
-generations saw, against the working gains: a held-out set of another seed (the four named
-trajectories and 8 partners drawn at seed 2000) and 8 partners over the partner range's
+"""The oracle's gains (best.json, tuned on the judged sets themselves) on partners none of its
+generations saw, against the working gains: the held-out set of another seed (the four named
+scenarios, the oracle's own, and 8 new partners drawn at seed 2000) and 8 partners over the partner range's
 distribution on drawn trajectories (tune.config.PARTNERS, seed 3000). C engine, float64, each
 scenario over its own length.
 
