@@ -13,7 +13,7 @@ to reconfigure in).
 CMA-ES (seed 0, 16 a generation, sigma 0.5) starts from the CPU default's tuned gains
 (docs/tune_cpu_guard/best_params.json). Writes best.json after every generation.
 
-    python docs/joint_feasibility/oracle.py 12
+    python docs/joint_feasibility/oracle.py 10
 """
 import json
 import pathlib
