@@ -136,7 +136,7 @@ def tuner_step(tuner_problem):
             raise ValueError("another set needs its own guard reference (one per scenario), and only it")
         if scenarios is None:
             scenarios, reference = tuner_problem.scenarios.scenarios, tuner_problem.reference
-        return step(z, jax.vmap(opt.init)(z), scenarios, jnp.asarray(reference))
+        return step(z, jax.vmap(opt.init)(z), scenarios, jax.tree.map(jnp.asarray, reference))
 
     return run
 

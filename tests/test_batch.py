@@ -55,6 +55,19 @@ def test_aggregate_takes_the_worst_of_the_extremes():
     assert float(agg.loss) == 1.5 and float(agg.terms["burden"]) == 1.0
 
 
+def test_combine_of_parts_is_the_aggregate_of_the_whole_set():
+    """A set evaluated in parts (batches of different horizons): combining the parts' aggregates
+    equals aggregating the whole set, extremes and size-weighted means alike."""
+    rng = np.random.default_rng(2)
+    m = cost.Metrics(*[jnp.asarray(rng.normal(size=5)) for _ in cost.Metrics._fields])
+    whole = B.Evaluation(metrics=m, loss=jnp.asarray(rng.normal(size=5)), terms={"burden": jnp.asarray(rng.normal(size=5))})
+    cut = lambda ev, s: jax.tree.map(lambda a: a[s], ev)  # noqa: E731
+    parts = [B.aggregate(cut(whole, slice(0, 2))), B.aggregate(cut(whole, slice(2, 5)))]
+    got, want = B.combine(parts, [2, 3]), B.aggregate(whole)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+
+
 def test_mismatched_batch_is_an_error(c_evaluate, scenario):
     batch = P.stack(_batch(3))._replace(alpha=jnp.ones(2))
     with pytest.raises(ValueError, match="alpha"):
@@ -89,11 +102,12 @@ def test_guarded_is_the_evaluation_with_that_reference():
     w = cost.LossWeights(guard=30.0)
     traces = [_trace(n=120, seed=s) for s in range(3)]
     batched = jax.tree.map(lambda *a: jnp.stack(a), *traces)
-    ref = jnp.asarray([0.5, 1.0, 2.0])
+    ref = cost.Reference(balance=jnp.asarray([0.5, 1.0, 2.0]), v_ratio=jnp.asarray([0.9, 0.2, 0.7]))
     plain = jax.vmap(lambda t: B.evaluation_of(t, 0.01, w))(batched)
     after = B.guarded(plain, ref, w)
     for j, tr in enumerate(traces):
-        direct = B.evaluation_of(tr, 0.01, w, ref[j])
+        direct = B.evaluation_of(tr, 0.01, w, jax.tree.map(lambda a, j=j: a[j], ref))
         assert float(after.loss[j]) == pytest.approx(float(direct.loss), rel=1e-12)
-        assert float(after.terms["guard"][j]) == pytest.approx(float(direct.terms["guard"]), rel=1e-12)
+        for term in ("guard", "configuration"):
+            assert float(after.terms[term][j]) == pytest.approx(float(direct.terms[term]), rel=1e-12)
         assert float(direct.terms["guard"]) > 0

@@ -70,12 +70,51 @@ def test_the_tuners_guard_reference_is_the_base_gains_balance_on_each_scenario(t
     gains (c_rollout) and cost.metrics; and its training loss is guarded (the tuner's search weights)."""
     from twmm_jax import cost, sim
 
-    assert tuner_problem.reference is not None and tuner_problem.reference.shape == (tuner_problem.scenarios.size,)
+    assert tuner_problem.reference is not None and tuner_problem.reference.balance.shape == (tuner_problem.scenarios.size,)
     assert cost.LossWeights(**tuner_config()["weights"]).guard > 0
     for j in range(tuner_problem.scenarios.size):
         sc = jax.tree.map(lambda a, j=j: a[j], tuner_problem.scenarios.scenarios)
         trace = c_rollout(tuner_problem.base, sc)
         want = float(cost.metrics(trace, robot.dt * sim.DECIMATION).balance_rms)
-        assert tuner_problem.reference[j] == pytest.approx(want, rel=1e-9)
+        assert tuner_problem.reference.balance[j] == pytest.approx(want, rel=1e-9)
         assert want > 0
 
+
+
+def test_a_set_of_two_lengths_runs_in_two_batches_each_over_its_own_horizon(robot, c_rollout):
+    """A training set whose scenarios differ in length by more than twice runs in two batches
+    (problem.length_buckets), each to its own end, through one compiled loop: every candidate's loss
+    over the set is the mean of each scenario's alone over its own steps (here from the rollout
+    inside XLA, c_rollout, over SHORT_STEPS: the short scenario's first 150 steps are those of a
+    150-step rollout), with the guard's reference of each, and its peak the larger of the two."""
+    from tune import problem as PR
+    from twmm_jax import batch as B
+    from twmm_jax import cost, human, sim
+    from twmm_jax import scenarios as S
+
+    walk = lambda *p: human.make_scenario(*human.segments(*p))  # noqa: E731
+    long = walk((0.05, (0, 0)), (0.15, (0.3, 0.03)), (0.1, (0.3, 0.03)), (0.1, (0, 0)))  # 0.4 s
+    short = walk((0.05, (0, 0)), (0.05, (0.2, 0.0)), (0.05, (0, 0)))  # 0.15 s
+    sset = S.stack([long, short], ["long", "short"])
+    cfg = tuner_config(horizon=0.0)
+    problem = PR.build(cfg, robot, scenarios=sset)
+    assert problem.buckets == (((0,), SHORT_STEPS), ((1,), 150)) and problem.n_steps == SHORT_STEPS
+    weights = cost.LossWeights(**cfg["weights"])
+    z = np.stack([problem.z0, problem.z0 + 0.3 * np.random.default_rng(0).normal(size=problem.z0.size)])
+    cands = [P.as_arrays(P.PAPER._replace(**dict(zip(problem.names, map(float, th))))) for th in PR.theta_of(problem, z)]
+
+    def alone(params, j, rows, reference=None):
+        trace = c_rollout(params, jax.tree.map(lambda a: a[j], sset.scenarios))
+        return B.evaluation_of(jax.tree.map(lambda a: a[:rows], trace), robot.dt * sim.DECIMATION, weights, reference)
+
+    rows = (SHORT_STEPS // sim.DECIMATION, 150 // sim.DECIMATION)
+    base = [alone(P.as_arrays(P.PAPER), j, rows[j]).metrics for j in range(2)]
+    refs = [cost.Reference(balance=m.balance_rms, v_ratio=m.v_ratio_loss) for m in base]
+    np.testing.assert_allclose(problem.reference.balance, [float(r.balance) for r in refs], rtol=1e-8)
+    np.testing.assert_allclose(problem.reference.v_ratio, [float(r.v_ratio) for r in refs], rtol=1e-8)
+    got = jax.device_get(problem.evaluate_batch(z, sset.scenarios, problem.reference))
+    for i, params in enumerate(cands):
+        each = [alone(params, j, rows[j], refs[j]) for j in range(2)]
+        assert float(got.loss[i]) == pytest.approx((float(each[0].loss) + float(each[1].loss)) / 2, rel=1e-8)
+        assert float(got.metrics.force_peak[i]) == pytest.approx(max(float(e.metrics.force_peak) for e in each), rel=1e-8)
+        assert float(each[0].metrics.force_peak) != float(each[1].metrics.force_peak)  # two different scenarios

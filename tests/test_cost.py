@@ -147,6 +147,28 @@ def test_balance_guard_against_hand_computed_values():
     assert float(cost.loss_terms(fallen, w, jnp.asarray(0.05))["guard"]) == pytest.approx(want, rel=1e-12)
 
 
+def test_configuration_hinge_starts_at_the_references_ratio_where_it_is_larger():
+    """The configuration term against a cost.Reference: its hinge at the base's ratio where that is
+    past configuration_target (a hold too short for the base to reconfigure in), at the target
+    where the base reconfigured; the ratio is Metrics.v_ratio_loss, V at the end over the power
+    mean of V while moving (hand-computed)."""
+    n = 100
+    w = cost.LossWeights()
+    v = jnp.full(n, 0.002).at[-1].set(0.0014)
+    tr = _trace(n)._replace(manipulability=v, fallen=jnp.zeros(n, bool))
+    vm = np.asarray(v)[np.asarray(tr.k) > 0]
+    ratio = 0.0014 / np.mean(vm**w.v_power) ** (1 / w.v_power)
+    assert float(cost.metrics(tr, DT).v_ratio_loss) == pytest.approx(ratio, rel=1e-12)
+    s = w.configuration_softness
+    for base, target in ((0.8, 0.8), (0.2, w.configuration_target)):
+        ref = cost.Reference(balance=jnp.asarray(0.05), v_ratio=jnp.asarray(base))
+        want = np.log1p(np.exp((ratio - target) / s))
+        assert float(cost.loss_terms(tr, w, ref)["configuration"]) == pytest.approx(want, rel=1e-12)
+    plain = np.log1p(np.exp((ratio - w.configuration_target) / s))  # a balance alone, or none: the target
+    assert float(cost.loss_terms(tr, w, jnp.asarray(0.05))["configuration"]) == pytest.approx(plain, rel=1e-12)
+    assert float(cost.loss_terms(tr, w)["configuration"]) == pytest.approx(plain, rel=1e-12)
+
+
 def test_balance_guard_gradient_matches_finite_differences():
     tr = _trace(seed=3)
     w = cost.LossWeights(guard=30.0)

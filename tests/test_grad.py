@@ -115,13 +115,29 @@ def test_a_non_finite_scenario_is_left_out_of_the_mean(scenario, mode):
     assert not bool(nothing.finite) and int(nothing.dropped) == 2 and np.all(np.asarray(nothing.grad) == 0)
 
 
+def test_a_set_in_parts_combines_to_the_whole_sets_gradient(scenario):
+    """grad.combine (a set run in batches of different horizons) equals the gradient of the whole
+    set at once: the loss the mean over all scenarios, the gradient the mean over the finite ones."""
+    gradient = jax.jit(G.make_gradient(_toy_loss, "reverse"))
+    items = [scenario._replace(human_k=scenario.human_k.at[0].set(k)) for k in (3.0, jnp.nan, 5.0, 7.0)]
+    theta, base = jnp.array([0.5, -2.0]), P.as_arrays(P.PAPER)
+    stacked = lambda xs: S.stack(xs, [str(i) for i in range(len(xs))]).scenarios  # noqa: E731
+    whole = gradient(theta, base, stacked(items))
+    parts = G.combine([gradient(theta, base, stacked(items[:3])), gradient(theta, base, stacked(items[3:]))], [3, 1])
+    np.testing.assert_allclose(np.asarray(parts.grad), np.asarray(whole.grad), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(parts.grad), 2 * (3.0 + 5.0 + 7.0) / 3 * np.asarray(theta), rtol=1e-12)
+    assert int(parts.dropped) == int(whole.dropped) == 1 and bool(parts.finite)
+    assert np.isnan(float(parts.loss)) and np.isnan(float(whole.loss))  # the mean holds the NaN scenario's loss
+    np.testing.assert_allclose(float(parts.evaluation.terms["burden"]), float(whole.evaluation.terms["burden"]))
+
+
 @pytest.mark.slow
 def test_a_diverged_rollout_is_dropped_from_the_set(tuner_problem, tuner_step, scenario):
     """The same through MJX, in the tuner's own step: a partner whose impedance is NaN makes its
     rollout diverge, and the set's gradient is the healthy scenario's."""
     z = _points_z(tuner_problem)
     bad = scenario._replace(human_k=scenario.human_k.at[0].set(jnp.nan))
-    ref = np.full(2, tuner_problem.reference[0])  # the short scenario's (tuner_set's first)
+    ref = jax.tree.map(lambda a: np.full(2, a[0]), tuner_problem.reference)  # the short scenario's (tuner_set's first)
     both, _, aux_both, finite_both = _updates(z, tuner_step(z, S.stack([scenario, bad], ["ok", "bad"]).scenarios, ref))
     alone, _, aux_alone, _ = _updates(z, tuner_step(z, S.stack([scenario, scenario], ["ok", "ok2"]).scenarios, ref))
     assert np.all(finite_both)

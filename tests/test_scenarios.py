@@ -25,6 +25,12 @@ def test_randomised_partners_reuse_the_named_trajectories_in_turn():
     np.testing.assert_array_equal(np.asarray(again.scenarios.human_k), np.asarray(st.scenarios.human_k))
 
 
+def test_length_buckets_group_scenarios_within_a_factor_of_two_of_the_longest():
+    assert S.length_buckets([50.0, 15.0, 10.0, 26.0, 5.0]) == [(0, 3), (1, 2), (4,)]
+    assert S.length_buckets([10.0, 10.0]) == [(0, 1)]
+    assert S.length_buckets([4.0, 8.0, 2.0]) == [(0, 1), (2,)]  # 2 s is a quarter of the longest
+
+
 def test_drawn_trajectories_stay_inside_their_ranges_and_end_at_rest():
     rng = np.random.default_rng(0)
     turns = 0

@@ -112,15 +112,19 @@ BASE_SET = {"paper": "paper", "table-iv": "table_iv"}  # the candidate that is e
 
 
 def _guarded(ev, base: int, cfg):
-    """Evaluations (candidates x scenarios) with the loss's balance guard against candidate `base`'s
-    balance on each scenario: the training loss's reference (the base gains'), so that the loss
-    column is the loss the run minimised."""
+    """Evaluations (candidates x scenarios) with the loss's reference taken from candidate `base` on
+    each scenario (its balance for the guard, its configuration ratio for the configuration
+    term's hinge), as the training loss's (the base gains'), so that the loss column is the loss
+    the run minimised; a run without the guard had no reference: ev unchanged."""
     import jax
 
     from twmm_jax import batch as B
     from twmm_jax import cost
 
-    return jax.device_get(B.guarded(ev, ev.metrics.balance_rms[base][None, :], cost.LossWeights(**cfg["weights"])))
+    if not cfg["weights"]["guard"] > 0:
+        return ev
+    reference = cost.Reference(balance=ev.metrics.balance_rms[base][None, :], v_ratio=ev.metrics.v_ratio_loss[base][None, :])
+    return jax.device_get(B.guarded(ev, reference, cost.LossWeights(**cfg["weights"])))
 
 
 # MJX on a CPU runs at about 1 % of the C engine's speed: there, by default, the engine check covers
@@ -276,15 +280,12 @@ def _in_group_order(frame):
 
 
 def _buckets(sets) -> list[tuple[str, ...]]:
-    """The groups split into batches of similar duration (within a factor of two of the longest)."""
-    order = sorted(sets, key=lambda grp: -sets[grp].duration)
-    buckets: list[list[str]] = []
-    for grp in order:
-        if buckets and sets[grp].duration * 2 >= sets[buckets[-1][0]].duration:
-            buckets[-1].append(grp)
-        else:
-            buckets.append([grp])
-    return [tuple(b) for b in buckets]
+    """The groups split into batches of similar duration (scenarios.length_buckets over the groups')."""
+    from twmm_jax import scenarios as S
+
+    names = list(sets)
+    return [tuple(names[i] for i in sorted(b, key=lambda i: -sets[names[i]].duration))
+            for b in S.length_buckets([sets[n].duration for n in names])]
 
 
 def format_table(df) -> str:

@@ -189,7 +189,9 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     opt = M.METHODS[method](problem, t, sharding, cfg)
     total = M.iterations_for(method, t, d, n_sc)
     engine = "mjx (gradient)" if method == "gradient" else f"{problem.engine} engine"
-    print(f"tune.optimize: {method} over {d} parameters, {lam} candidates x {n_sc} scenarios x {problem.n_steps} steps, "
+    steps = (f"x {problem.n_steps} steps" if len(problem.buckets) == 1 else  # batches of different lengths
+             "(" + " + ".join(f"{len(idx)} x {n}" for idx, n in problem.buckets) + " steps)")
+    print(f"tune.optimize: {method} over {d} parameters, {lam} candidates x {n_sc} scenarios {steps}, "
           f"{total} iterations, on {D.describe(devs)} ({jax.default_backend()}, {t['precision']}, {engine})", file=sys.stderr)
     if state is None:
         rng = np.random.default_rng(t["seed"])

@@ -2,11 +2,14 @@
 gradient (twmm_jax.grad's, composed with tune.transform's coordinates) and its forward
 evaluation on either engine (twmm_jax.batch's), both recording the same metrics.
 
-The scenario set is an argument of both (`problem.gradient(z, problem.scenarios.scenarios,
+A set of scenarios of different lengths runs in batches of similar length (length_buckets), each
+to its longest: a 10 s partner is not padded to the paper scenario's 50 s. The scenario set is an
+argument of both (`problem.gradient(z, problem.scenarios.scenarios,
 problem.reference)`), not a constant folded into the compiled program: one compilation serves every
 set of the same size. So is the loss's balance guard's reference, one per scenario: the balance
-deviation the base gains reach on it (`reference`), computed once by `build` on the problem's engine
-when the guard is weighted (weights.guard > 0; else None: no guard)."""
+deviation and configuration ratio the base gains reach on it (`reference`, a cost.Reference),
+computed once by `build` on the problem's engine when the guard is weighted (weights.guard > 0; else
+None: no guard, and the configuration term's hinge at its fixed target)."""
 from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
@@ -38,12 +41,16 @@ class Problem(NamedTuple):
     base: P.Params
     z0: np.ndarray  # the start (the base's values) in transformed coordinates
     scenarios: S.ScenarioSet
-    n_steps: int
+    buckets: tuple  # ((scenario indices, steps), ...): the batches the set runs in (length_buckets)
     gradient: Callable  # (z, scenarios, reference) -> grad.Gradient over the stacked set (MJX)
-    evaluate: Callable  # (z, scenarios, reference) -> batch.Evaluation over the stacked set (the configured engine)
     engine: str
     evaluate_batch: Callable  # (z batch, scenarios, reference) -> evaluate's for each z, batched (a host loop on the C engine)
-    reference: np.ndarray | None  # (S,) the base's balance_rms on each training scenario (the guard's), or None
+    reference: cost.Reference | None  # of (S,) arrays: the base's balance and configuration on each training scenario, or None
+
+    @property
+    def n_steps(self) -> int:
+        """Steps of the longest batch (length_buckets)."""
+        return max(n for _, n in self.buckets)
 
 
 def to_theta(problem: Problem, z: jax.Array) -> jax.Array:
@@ -68,7 +75,7 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
     base = P.as_arrays(P.BASES[t["base"]])
     z0 = T.to_z(np.array([float(getattr(base, n)) for n in names]), low, high)
     scen = scenarios if scenarios is not None else S.build(C.set_spec(cfg[section]), float(robot.geometry.gravity))
-    n_steps = sim.n_steps_for(robot, t["horizon"] if t["horizon"] > 0 else scen.duration)
+    buckets = length_buckets(robot, scen, t["horizon"])
     weights = cost.LossWeights(**cfg["weights"])
     design = ctl.Design(**cfg["controller"])
     lo, hi = jnp.asarray(low), jnp.asarray(high)
@@ -76,20 +83,34 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
     def z_to_theta(z):
         return T.to_params(z, lo.astype(z.dtype), hi.astype(z.dtype))
 
-    loss = G.make_loss(robot, n_steps, names, weights=weights, design=design, truncate_every=t["truncate_every"] or None)
-    gradient_theta = G.make_gradient(lambda z, b, sc, ref: loss(z_to_theta(z), b, sc, ref), t["gradient_mode"])
+    def part(tree, idx):  # a bucket's scenarios (or references) of a stacked set
+        if tree is None or len(buckets) == 1:
+            return tree
+        return jax.tree.map(lambda a: jnp.asarray(a)[np.asarray(idx)], tree)
+
+    gradients = []
+    for _, n_steps in buckets:
+        loss = G.make_loss(robot, n_steps, names, weights=weights, design=design, truncate_every=t["truncate_every"] or None)
+        gradients.append(G.make_gradient(lambda z, b, sc, ref, loss=loss: loss(z_to_theta(z), b, sc, ref), t["gradient_mode"]))
 
     def gradient(z: jax.Array, scenarios: human.Scenario, reference: Any) -> G.Gradient:
-        return gradient_theta(z, base, scenarios, reference)
+        return G.combine([g(z, base, part(scenarios, idx), part(reference, idx))
+                          for g, (idx, _) in zip(gradients, buckets)], [len(idx) for idx, _ in buckets])
 
-    set_evaluate = B.make_set_evaluate(robot, n_steps, weights=weights, engine=t["engine"], design=design)
-
-    def evaluate(z: jax.Array, scenarios: human.Scenario, reference: Any) -> B.Evaluation:
-        return set_evaluate(G.with_values(base, names, z_to_theta(z)), scenarios, reference)
-
-    each_batch = B.make_evaluate_batch(robot, n_steps, weights=weights, engine=t["engine"], design=design)
+    if t["engine"] == "c":  # one compiled host loop, run to each bucket's horizon
+        one = B.make_evaluate_batch(robot, buckets[0][1], weights=weights, engine="c", design=design)
+        each_batches = [lambda p, sc, ref, n=n: one(p, sc, ref, n_steps=n) for _, n in buckets]
+    else:  # MJX compiles the horizon in: one program per bucket
+        each_batches = [B.make_evaluate_batch(robot, n, weights=weights, engine=t["engine"], design=design)
+                        for _, n in buckets]
     aggregate = jax.jit(jax.vmap(B.aggregate))
     params_of = jax.jit(jax.vmap(lambda z: G.with_values(base, names, z_to_theta(z))))
+    order = np.argsort(np.concatenate([idx for idx, _ in buckets]))  # the buckets' columns back in the set's order
+
+    def each_batch(params: P.Params, scenarios: human.Scenario, reference: Any = None) -> B.Evaluation:
+        evs = [jax.device_get(run(params, part(scenarios, idx), part(reference, idx)))
+               for run, (idx, _) in zip(each_batches, buckets)]
+        return jax.tree.map(lambda *a: np.concatenate(a, axis=1)[:, order], *evs)
 
     def evaluate_batch(z: jax.Array, scenarios: human.Scenario, reference: Any) -> B.Evaluation:
         return aggregate(each_batch(params_of(jnp.asarray(z)), scenarios, reference))
@@ -97,8 +118,19 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
     reference = None
     if weights.guard > 0 and with_reference:  # the base's own rollouts on the set, once: its balance on each scenario
         ev = each_batch(params_of(jnp.asarray(z0)[None]), jax.tree.map(jnp.asarray, scen.scenarios))
-        reference = np.asarray(jax.device_get(ev.metrics.balance_rms))[0]
-    return Problem(names, low, high, base, z0, scen, n_steps, gradient, evaluate, t["engine"], evaluate_batch, reference)
+        reference = cost.Reference(balance=np.asarray(ev.metrics.balance_rms)[0], v_ratio=np.asarray(ev.metrics.v_ratio_loss)[0])
+    return Problem(names, low, high, base, z0, scen, buckets, gradient, t["engine"], evaluate_batch, reference)
+
+
+def length_buckets(robot: rb.Robot, scen: S.ScenarioSet, horizon: float) -> tuple[tuple[tuple[int, ...], int], ...]:
+    """(scenario indices, steps) of each batch the set runs in: with a horizon, the whole set over
+    it; else scenarios.length_buckets' groups, each over its longest scenario (a shorter one holds
+    still to the group's end: at most twice its length, where padding the whole set to its longest
+    gave a 10 s partner the paper scenario's 50 s)."""
+    if horizon > 0:
+        return ((tuple(range(scen.size)), sim.n_steps_for(robot, horizon)),)
+    durations = scen.durations or (scen.duration,) * scen.size
+    return tuple((idx, sim.n_steps_for(robot, max(durations[i] for i in idx))) for idx in S.length_buckets(durations))
 
 
 def record(ev: B.Evaluation) -> dict[str, Any]:
@@ -108,4 +140,4 @@ def record(ev: B.Evaluation) -> dict[str, Any]:
     return out
 
 
-__all__ = ["METRICS", "Problem", "TERMS", "build", "record", "theta_of", "to_theta"]
+__all__ = ["METRICS", "Problem", "TERMS", "build", "length_buckets", "record", "theta_of", "to_theta"]

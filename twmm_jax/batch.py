@@ -52,7 +52,7 @@ def evaluation_of(trace: sim.Trace, dt: float, weights: cost.LossWeights = cost.
     """A rollout's trace (rows dt apart) reduced to its metrics, loss and loss terms (reference:
     as cost.loss_terms)."""
     terms = cost.loss_terms(trace, weights, reference)
-    return Evaluation(metrics=cost.metrics(trace, dt), loss=cost.combine(terms, weights), terms=terms)
+    return Evaluation(metrics=cost.metrics(trace, dt, weights.v_power), loss=cost.combine(terms, weights), terms=terms)
 
 
 def evaluation_over_rows(trace: sim.Trace, dt: float, rows, weights: cost.LossWeights = cost.LossWeights()) -> Evaluation:
@@ -78,13 +78,16 @@ def evaluation_over_rows(trace: sim.Trace, dt: float, rows, weights: cost.LossWe
 
 
 def guarded(ev: Evaluation, reference: Any, weights: cost.LossWeights = cost.LossWeights()) -> Evaluation:
-    """ev (of any batch shape) with its guard term and loss for `reference` (broadcast against
-    ev's balance_rms: per scenario on its last axis), from its metrics alone: what evaluation_of
-    gives with that reference, for a reference known only after the rollouts (tune.evaluate's:
-    the base gains' on the same scenarios)."""
-    guard = cost.balance_guard(jnp.asarray(ev.metrics.balance_rms), reference, weights)
-    loss = ev.loss + weights.guard * (guard - ev.terms["guard"])
-    return ev._replace(loss=loss, terms={**ev.terms, "guard": guard})
+    """ev (of any batch shape) with its guard and configuration terms and loss for `reference` (a
+    cost.Reference or its balance alone, broadcast against ev's metrics: per scenario on the last
+    axis), from its metrics alone: what evaluation_of gives with that reference, for a reference
+    known only after the rollouts (tune.evaluate's: the base gains' on the same scenarios)."""
+    balance = reference.balance if isinstance(reference, cost.Reference) else reference
+    guard = cost.balance_guard(jnp.asarray(ev.metrics.balance_rms), balance, weights)
+    config = cost.configuration_hinge(jnp.asarray(ev.metrics.v_ratio_loss), reference, weights)
+    loss = (ev.loss + weights.guard * (guard - ev.terms["guard"])
+            + weights.configuration * (config - ev.terms["configuration"]))
+    return ev._replace(loss=loss, terms={**ev.terms, "guard": guard, "configuration": config})
 
 
 # Over a scenario set: the worst case for the extremes, the mean for everything else.
@@ -100,6 +103,24 @@ def aggregate(ev: Evaluation) -> Evaluation:
 
     metrics = cost.Metrics(**{n: reduce(n, getattr(ev.metrics, n)) for n in cost.Metrics._fields})
     return Evaluation(metrics=metrics, loss=jnp.mean(ev.loss, axis=0), terms=jax.tree.map(lambda a: jnp.mean(a, 0), ev.terms))
+
+
+def combine(parts: list[Evaluation], sizes: list[int]) -> Evaluation:
+    """aggregate() of a set from the aggregates of its parts (of `sizes` scenarios each): the worst
+    and best over the parts, the means weighted by their sizes."""
+    w = [n / sum(sizes) for n in sizes]
+
+    def reduce(name, values):
+        if name in WORST:
+            return jnp.max(jnp.stack(values), axis=0)
+        if name in BEST:
+            return jnp.min(jnp.stack(values), axis=0)
+        return sum(wi * v for wi, v in zip(w, values))
+
+    metrics = cost.Metrics(**{n: reduce(n, [getattr(p.metrics, n) for p in parts]) for n in cost.Metrics._fields})
+    mean = lambda *a: sum(wi * v for wi, v in zip(w, a))  # noqa: E731
+    return Evaluation(metrics=metrics, loss=mean(*[p.loss for p in parts]),
+                      terms=jax.tree.map(mean, *[p.terms for p in parts]))
 
 
 def make_set_evaluate(
@@ -124,7 +145,8 @@ def make_evaluate_batch(
 ) -> Callable[..., Evaluation]:
     """evaluate(params, scenarios, reference=None) -> Evaluation with leading axes (B, S): each of a
     batch of B Params (leading axis B) on each of a stacked set of S scenarios (reference: None, or
-    one per scenario, as cost.loss_terms).
+    one per scenario, as cost.loss_terms). On the C engine evaluate(..., n_steps=M) runs M steps
+    instead, through the same compiled loop (on MJX the horizon is compiled in: build another).
 
     On MuJoCo's C engine its B x S rollouts run in one host-driven loop (twmm_jax.c_loop, 1.4 to 1.7
     times as fast a step on the 2-core CPU as the callback inside XLA's loop) and are reduced in one
@@ -143,9 +165,9 @@ def make_evaluate_batch(
     reduce = jax.jit(jax.vmap(lambda tr, refs: jax.vmap(lambda t, ref: evaluation_of(t, dt, weights, ref))(tr, refs),
                               in_axes=(0, None)))
 
-    def evaluate(params: P.Params, scenarios: human.Scenario, reference: Any = None) -> Evaluation:
+    def evaluate(params: P.Params, scenarios: human.Scenario, reference: Any = None, n_steps: int = n_steps) -> Evaluation:
         P.batch_size(params)  # a one-line error for a bad batch
-        return reduce(c_loop.over_set(run, params, scenarios), reference)
+        return reduce(c_loop.over_set(run, params, scenarios, n_steps=n_steps), reference)
 
     return evaluate
 
@@ -211,4 +233,4 @@ class Batched:
         return jax.tree.map(lambda *a: np.concatenate(a), *outs)
 
 
-__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "evaluation_of", "evaluation_over_rows", "guarded", "make_evaluate", "make_evaluate_batch", "make_set_evaluate", "pad"]
+__all__ = ["BEST", "Batched", "Evaluation", "WORST", "aggregate", "combine", "evaluation_of", "evaluation_over_rows", "guarded", "make_evaluate", "make_evaluate_batch", "make_set_evaluate", "pad"]

@@ -49,7 +49,8 @@ def make_batch_rollout(
         whole, and a batch of 6 1.3x slower: benchmarks/NOTES.md, 9).
       threads: the C stepper's pool (engine.make's `threads`).
     Returns a function of a Params and a Scenario, each with a leading batch axis N on every leaf,
-    giving a Trace of numpy arrays with leading axes (N, n_steps // decimation).
+    giving a Trace of numpy arrays with leading axes (N, n_steps // decimation); run(..., n_steps=M)
+    steps M instead, with the same compiled parts (they do not depend on the horizon).
     """
     if n_steps <= 0 or decimation <= 0 or n_steps % decimation:
         raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
@@ -103,7 +104,9 @@ def make_batch_rollout(
                              jax.jit(jax.vmap(jax.vmap(rows))), out_like)
         return compiled[key]
 
-    def run(params, scenarios) -> sim.Trace:
+    def run(params, scenarios, n_steps: int = n_steps) -> sim.Trace:
+        if n_steps <= 0 or n_steps % decimation:
+            raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
         leaves = jax.tree.leaves((params, scenarios))
         sizes = {np.shape(x)[0] if np.ndim(x) else None for x in leaves}
         if len(sizes) != 1 or None in sizes:
@@ -149,14 +152,14 @@ def make_batch_rollout(
     return run
 
 
-def over_set(run: Callable[..., sim.Trace], params, scenarios) -> sim.Trace:
+def over_set(run: Callable[..., sim.Trace], params, scenarios, **kw) -> sim.Trace:
     """run's traces of each of a batch of B Params (leading axis B) on each of a stacked set of S
-    scenarios, in one loop of B x S rollouts: a Trace with leading axes (B, S)."""
+    scenarios, in one loop of B x S rollouts: a Trace with leading axes (B, S) (kw: run's, n_steps)."""
     b = {np.shape(x)[0] for x in jax.tree.leaves(params)}.pop()
     s = {np.shape(x)[0] for x in jax.tree.leaves(scenarios)}.pop()
     each = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), s, axis=0), params)  # item i * S + j: (i, j)
     every = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (b,) + (1,) * (jnp.ndim(x) - 1)), scenarios)
-    return jax.tree.map(lambda x: x.reshape((b, s) + x.shape[1:]), run(each, every))
+    return jax.tree.map(lambda x: x.reshape((b, s) + x.shape[1:]), run(each, every, **kw))
 
 
 __all__ = ["OVERLAP_FROM", "make_batch_rollout", "over_set"]

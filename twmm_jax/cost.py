@@ -37,6 +37,9 @@ SETTLED_RATE = 0.02  # rad/s (about 1 deg/s): the heading has settled once |phi'
 STOPPED_EPS = 1e-6  # m: the desired point has stopped once it moves less than this to its end
 
 
+V_POWER = 16.0  # the power mean that smooths the maximum of V while moving (LossWeights.v_power)
+
+
 class Metrics(NamedTuple):
     """Scalar summaries of one rollout (each a 0-d array; batched under vmap)."""
 
@@ -54,6 +57,7 @@ class Metrics(NamedTuple):
     v_end: jax.Array  # V (33) at the end of the hold
     v_moving: jax.Array  # the largest V while the object moved faster than v_a (k > 0)
     v_ratio: jax.Array  # v_end / v_moving: < 1 where the platform reconfigured after the stop
+    v_ratio_loss: jax.Array  # v_end over the power mean of V while moving: the ratio the loss's configuration term sees
     phi_change: jax.Array  # heading at the end less the heading at the start, rad
     settle_time: jax.Array  # s from the stop until |phi'| < SETTLED_RATE for good (inf: still turning)
     tracking_rms: jax.Array  # RMS distance of the object from the human's desired point, m
@@ -76,8 +80,8 @@ def settle_time(trace: Trace) -> jax.Array:
     return jnp.where(last == n - 1, jnp.inf, settled_at - t_stop)
 
 
-def metrics(trace: Trace, dt: float) -> Metrics:
-    """Metrics of one trace; `dt` is the time between its rows, s."""
+def metrics(trace: Trace, dt: float, v_power: float = V_POWER) -> Metrics:
+    """Metrics of one trace; `dt` is the time between its rows, s; v_power: LossWeights.v_power (v_ratio_loss's)."""
     f = trace.f_hum[:, :2]
     f_norm2 = jnp.sum(f * f, axis=1)
     f_norm = _safe_sqrt(f_norm2)
@@ -102,6 +106,7 @@ def metrics(trace: Trace, dt: float) -> Metrics:
         v_end=trace.manipulability[-1],
         v_moving=v_moving,
         v_ratio=trace.manipulability[-1] / jnp.where(v_moving > 0, v_moving, jnp.inf),
+        v_ratio_loss=trace.manipulability[-1] / _moving_v(trace, v_power),
         phi_change=trace.phi[-1] - trace.phi[0],
         settle_time=settle_time(trace),
         tracking_rms=_safe_sqrt(jnp.mean(jnp.sum((trace.obj_pos[:, :2] - trace.obj_des) ** 2, axis=1))),
@@ -123,7 +128,7 @@ class LossWeights(NamedTuple):
     rate_scale: float = 0.5  # rad/s
     fall_margin: float = 0.8 * FALL_PITCH  # rad: the pitch penalty starts here
     fall_softness: float = 0.05  # rad
-    v_power: float = 16.0  # V while moving: the power mean of V over the moving rows (k > 0), a smooth max
+    v_power: float = V_POWER  # V while moving: the power mean of V over the moving rows (k > 0), a smooth max
     # "reconfigured": V at the end at most this fraction of V while moving; the hinge's width. Not
     # reconfiguring (a ratio of ~0.8) then costs ~6, more than the force it saves (~14 N RMS: ~3).
     configuration_target: float = 0.5
@@ -136,12 +141,23 @@ class LossWeights(NamedTuple):
     guard_softness: float = 0.05
 
 
-def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: jax.Array | None = None
+class Reference(NamedTuple):
+    """What the loss holds a rollout to on its scenario: the base gains' own figures there (the
+    tuner's Problem rolls them out once on each training scenario)."""
+
+    balance: jax.Array  # RMS balance deviation, rad (Metrics.balance_rms): the guard's
+    v_ratio: jax.Array  # the configuration ratio the loss sees (Metrics.v_ratio_loss)
+
+
+def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: Reference | jax.Array | None = None
                ) -> dict[str, jax.Array]:
     """The loss's terms, each smooth in the trace (no hard max where a gradient must pass).
 
-    reference: the balance deviation (RMS, rad, as Metrics.balance_rms) that the guard term holds
-    this trace's under (the base gains' on the same scenario); None: the guard term is 0."""
+    reference: a Reference, or its balance alone. The guard term holds this trace's balance
+    deviation under the reference's; the configuration term's hinge starts at the larger of
+    configuration_target and the reference's ratio: a scenario whose hold is too short for the base
+    gains to reconfigure in asks no faster reconfiguration than theirs (a drawn partner's 6 s hold:
+    README, "The CPU default"). None: the guard term is 0, the hinge at configuration_target."""
     f = trace.f_hum[:, :2]
     f2 = jnp.sum(f * f, axis=1)
     burden = _safe_sqrt(jnp.mean(f2)) / weights.force_scale
@@ -151,11 +167,25 @@ def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: ja
     balance = _safe_sqrt(_mean_over(dev * dev, upright))
     stability = balance / weights.balance_scale + _safe_sqrt(_mean_over(trace.q0_dot**2, upright)) / weights.rate_scale
     ratio = trace.manipulability[-1] / _moving_v(trace, weights.v_power)
-    configuration = jax.nn.softplus((ratio - weights.configuration_target) / weights.configuration_softness)
+    configuration = configuration_hinge(ratio, reference, weights)
     excess = jax.nn.softplus((jnp.abs(trace.q0) - weights.fall_margin) / weights.fall_softness)
     fall = jnp.mean(excess) + trace.fallen[-1].astype(trace.q0.dtype)  # the flag: a constant penalty
     return {"burden": burden, "peak": peak, "stability": stability, "configuration": configuration, "fall": fall,
-            "guard": balance_guard(balance, reference, weights)}
+            "guard": balance_guard(balance, _balance_of(reference), weights)}
+
+
+def configuration_hinge(ratio: jax.Array, reference: Reference | jax.Array | None,
+                        weights: LossWeights = LossWeights()) -> jax.Array:
+    """The configuration term: softplus((ratio - target) / configuration_softness), the target
+    configuration_target, or the reference's ratio where that is larger (loss_terms)."""
+    target = jnp.asarray(weights.configuration_target, ratio.dtype)
+    if isinstance(reference, Reference):
+        target = jnp.maximum(target, jnp.asarray(reference.v_ratio, ratio.dtype))
+    return jax.nn.softplus((ratio - target) / weights.configuration_softness)
+
+
+def _balance_of(reference: Reference | jax.Array | None) -> jax.Array | None:
+    return reference.balance if isinstance(reference, Reference) else reference
 
 
 def balance_guard(balance: jax.Array, reference: jax.Array | None, weights: LossWeights = LossWeights()) -> jax.Array:
@@ -215,4 +245,5 @@ def _smooth_max(x: jax.Array, sharpness: jax.Array) -> jax.Array:
     return jax.nn.logsumexp(sharpness * x) / sharpness
 
 
-__all__ = ["LossWeights", "Metrics", "SETTLED_RATE", "balance_guard", "combine", "loss", "loss_terms", "metrics", "settle_time", "stop_time"]
+__all__ = ["LossWeights", "Metrics", "Reference", "SETTLED_RATE", "V_POWER", "balance_guard", "combine",
+           "configuration_hinge", "loss", "loss_terms", "metrics", "settle_time", "stop_time"]

@@ -115,9 +115,22 @@ def make_gradient(loss: Callable, mode: str = "reverse") -> Callable[[jax.Array,
     return gradient
 
 
+def combine(parts: Sequence[Gradient], sizes: Sequence[int]) -> Gradient:
+    """One Gradient of a set from those of its parts (of `sizes` scenarios each; a set run in
+    batches of different horizons): the loss the mean over all scenarios, the gradient the mean
+    over all finite ones, the evaluation aggregated as batch.aggregate would over the whole set."""
+    if len(parts) == 1:
+        return parts[0]
+    w = jnp.asarray(sizes, jnp.result_type(float)) / sum(sizes)
+    ok = jnp.stack([n - p.dropped for p, n in zip(parts, sizes)]).astype(w.dtype)
+    grad = sum(k * p.grad for k, p in zip(ok, parts)) / jnp.maximum(jnp.sum(ok), 1)
+    return Gradient(loss=sum(wi * p.loss for wi, p in zip(w, parts)), grad=grad, finite=jnp.sum(ok) > 0,
+                    dropped=sum(p.dropped for p in parts), evaluation=B.combine([p.evaluation for p in parts], sizes))
+
+
 def _with(sc, ref) -> tuple:
     """A loss's scenario arguments: (sc,) without a reference (the loss's own default), else (sc, ref)."""
     return (sc,) if ref is None else (sc, ref)
 
 
-__all__ = ["Gradient", "MODES", "check_tunable", "make_gradient", "make_loss", "set_loss", "values_of", "with_values"]
+__all__ = ["Gradient", "MODES", "check_tunable", "combine", "make_gradient", "make_loss", "set_loss", "values_of", "with_values"]

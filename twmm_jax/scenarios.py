@@ -131,6 +131,20 @@ def stack(items: Sequence[human.Scenario], labels: Sequence[str],
     return ScenarioSet(batch, tuple(labels), max(own), own)
 
 
+def length_buckets(durations: Sequence[float]) -> list[tuple[int, ...]]:
+    """Indices into `durations` grouped for batches that run to their longest: longest first, each
+    group holding the scenarios within a factor of two of its first (a short scenario batched with a
+    long one costs the long one's steps; a separate batch costs its own per-step overhead)."""
+    order = sorted(range(len(durations)), key=lambda i: (-float(durations[i]), i))
+    buckets: list[list[int]] = []
+    for i in order:
+        if buckets and float(durations[i]) * 2 >= float(durations[buckets[-1][0]]):
+            buckets[-1].append(i)
+        else:
+            buckets.append([i])
+    return [tuple(sorted(b)) for b in buckets]
+
+
 def build(spec: SetSpec, gravity: float) -> ScenarioSet:
     """The named scenarios, then spec.n_random randomised ones (trajectories taken in turn, or
     drawn: spec.trajectories).
@@ -175,5 +189,5 @@ def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
                    impedance_sigma=0.4, mass_range=(0.5, 1.5))
 
 
-__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "partner_range", "pad_knots", "random_trajectory",
-           "randomised", "stack"]
+__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "length_buckets", "partner_range", "pad_knots",
+           "random_trajectory", "randomised", "stack"]
