@@ -11,8 +11,9 @@ to the partner rather than fitted to one human. Draws (each independent, from on
 The randomised scenarios reuse the named trajectories in turn (`trajectories = "named"`), or each
 draws its own carry (`"random"`, random_trajectory: a speed from a creep to a brisk carry, a
 heading, half of them a turn of up to 90 degrees on the way, then a hold). Scenarios of different
-lengths are padded to one knot count (knots appended past the end at the last velocity) and run
-for the longest duration: a shorter one simply holds still longer.
+lengths are padded to one knot count (knots appended past the end at the last velocity); a batch
+runs to its longest, where a shorter one simply holds still longer, so the tuner and tune.evaluate
+run a set in batches of similar length (length_buckets).
 """
 from __future__ import annotations
 
