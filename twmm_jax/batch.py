@@ -82,8 +82,7 @@ def guarded(ev: Evaluation, reference: Any, weights: cost.LossWeights = cost.Los
     cost.Reference or its balance alone, broadcast against ev's metrics: per scenario on the last
     axis), from its metrics alone: what evaluation_of gives with that reference, for a reference
     known only after the rollouts (tune.evaluate's: the base gains' on the same scenarios)."""
-    balance = reference.balance if isinstance(reference, cost.Reference) else reference
-    guard = cost.balance_guard(jnp.asarray(ev.metrics.balance_rms), balance, weights)
+    guard = cost.balance_guard(jnp.asarray(ev.metrics.balance_rms), reference, weights)
     config = cost.configuration_hinge(jnp.asarray(ev.metrics.v_ratio_loss), reference, weights)
     loss = (ev.loss + weights.guard * (guard - ev.terms["guard"])
             + weights.configuration * (config - ev.terms["configuration"]))
@@ -95,32 +94,25 @@ WORST = ("force_peak", "balance_max", "lean_max", "fell", "diverged", "settle_ti
 BEST = ("fall_margin",)
 
 
-def aggregate(ev: Evaluation) -> Evaluation:
+def aggregate(ev: Evaluation, weights: Any = None) -> Evaluation:
     """One Evaluation from a scenario axis (the leading one): the worst of the extremes and the
-    flags (max; min for the fall margin), the mean of every other metric, of the loss and its terms."""
+    flags (max; min for the fall margin), the mean of every other metric, of the loss and its terms
+    (weights: None, or one per entry of that axis summing to 1, for a weighted mean)."""
+    mean = (lambda a: jnp.mean(a, axis=0)) if weights is None else (  # noqa: E731
+        lambda a: jnp.tensordot(jnp.asarray(weights, a.dtype), a, axes=1))
+
     def reduce(name, value):
-        return (jnp.max if name in WORST else jnp.min if name in BEST else jnp.mean)(value, axis=0)
+        return jnp.max(value, axis=0) if name in WORST else jnp.min(value, axis=0) if name in BEST else mean(value)
 
     metrics = cost.Metrics(**{n: reduce(n, getattr(ev.metrics, n)) for n in cost.Metrics._fields})
-    return Evaluation(metrics=metrics, loss=jnp.mean(ev.loss, axis=0), terms=jax.tree.map(lambda a: jnp.mean(a, 0), ev.terms))
+    return Evaluation(metrics=metrics, loss=mean(ev.loss), terms=jax.tree.map(mean, ev.terms))
 
 
 def combine(parts: list[Evaluation], sizes: list[int]) -> Evaluation:
     """aggregate() of a set from the aggregates of its parts (of `sizes` scenarios each): the worst
     and best over the parts, the means weighted by their sizes."""
-    w = [n / sum(sizes) for n in sizes]
-
-    def reduce(name, values):
-        if name in WORST:
-            return jnp.max(jnp.stack(values), axis=0)
-        if name in BEST:
-            return jnp.min(jnp.stack(values), axis=0)
-        return sum(wi * v for wi, v in zip(w, values))
-
-    metrics = cost.Metrics(**{n: reduce(n, [getattr(p.metrics, n) for p in parts]) for n in cost.Metrics._fields})
-    mean = lambda *a: sum(wi * v for wi, v in zip(w, a))  # noqa: E731
-    return Evaluation(metrics=metrics, loss=mean(*[p.loss for p in parts]),
-                      terms=jax.tree.map(mean, *[p.terms for p in parts]))
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *parts)
+    return aggregate(stacked, jnp.asarray(sizes, float) / sum(sizes))
 
 
 def make_set_evaluate(

@@ -171,7 +171,7 @@ def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: Re
     excess = jax.nn.softplus((jnp.abs(trace.q0) - weights.fall_margin) / weights.fall_softness)
     fall = jnp.mean(excess) + trace.fallen[-1].astype(trace.q0.dtype)  # the flag: a constant penalty
     return {"burden": burden, "peak": peak, "stability": stability, "configuration": configuration, "fall": fall,
-            "guard": balance_guard(balance, _balance_of(reference), weights)}
+            "guard": balance_guard(balance, reference, weights)}
 
 
 def configuration_hinge(ratio: jax.Array, reference: Reference | jax.Array | None,
@@ -184,16 +184,15 @@ def configuration_hinge(ratio: jax.Array, reference: Reference | jax.Array | Non
     return jax.nn.softplus((ratio - target) / weights.configuration_softness)
 
 
-def _balance_of(reference: Reference | jax.Array | None) -> jax.Array | None:
-    return reference.balance if isinstance(reference, Reference) else reference
-
-
-def balance_guard(balance: jax.Array, reference: jax.Array | None, weights: LossWeights = LossWeights()) -> jax.Array:
+def balance_guard(balance: jax.Array, reference: Reference | jax.Array | None, weights: LossWeights = LossWeights()
+                  ) -> jax.Array:
     """The guard term: s softplus((balance / reference - 1) / s), s = guard_softness: about the
     relative excess of the balance deviation over the reference's where it is larger, s ln 2 at the
     reference, near 0 below it; 0 without a reference."""
     if reference is None:
         return jnp.zeros_like(balance)
+    if isinstance(reference, Reference):
+        reference = reference.balance
     s = weights.guard_softness
     ref = jnp.maximum(jnp.asarray(reference, balance.dtype), jnp.finfo(balance.dtype).tiny)
     return s * jax.nn.softplus((balance / ref - 1.0) / s)
