@@ -73,11 +73,18 @@ class Space(NamedTuple):
 # Every tunable parameter (params.TUNABLE). The gains span x1/2 to x2 of the working
 # (PAPER) values on a log scale; v_a walking speeds from 2 to 20 cm/s; alpha a switch 1/alpha wide
 # from 33 mm/s to 0.3 mm/s.
+# A term the working gains leave off spans its params.OFF_TERM_RANGES range.
 _GAINS = tuple(n for n in P.TUNABLE if n not in ("v_a", "alpha"))
 
 
+def _gain_axis(name: str) -> Axis:
+    if name in P.OFF_TERM_RANGES:
+        return Axis(name, *P.OFF_TERM_RANGES[name], "log")
+    return Axis(name, getattr(P.PAPER, name) / 2, getattr(P.PAPER, name) * 2, "log")
+
+
 def default_space(rows: int = 1024) -> Space:
-    axes = [Axis(n, getattr(P.PAPER, n) / 2, getattr(P.PAPER, n) * 2, "log") for n in _GAINS]
+    axes = [_gain_axis(n) for n in _GAINS]
     axes += [Axis("v_a", 0.02, 0.2, "linear"), Axis("alpha", 30.0, 3000.0, "log")]
     return Space(axes=tuple(axes), rows=rows, controller=controller_choices({}))
 

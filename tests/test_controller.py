@@ -87,6 +87,39 @@ def test_switching_function_is_eq_35():
         assert float(base.switching(params, jnp.asarray(v))) == pytest.approx((1 - e) / (1 + e), abs=1e-12)
 
 
+
+def test_yaw_following_adds_the_human_moment_to_eq_34(robot):
+    """phi''_ref is eq. (34) plus follow_yaw times the human force's moment about the platform's
+    vertical axis, (x_3rd x F)_z in Sigma_R, with x_3rd where MuJoCo puts the control point (site
+    position less the axle midpoint, rotated into Sigma_R); off (0, the paper's) it is eq. (34)."""
+    m, g = robot.mj_model, robot.geometry
+    rng = np.random.default_rng(4)
+    d = mujoco.MjData(m)
+    for _ in range(3):
+        phi = rng.uniform(-np.pi, np.pi)
+        d.qpos[:] = rb.rest_qpos(robot, payload_mass=1.0, phi=phi)
+        d.qpos[list(robot.idx.arm_qpos)] += rng.uniform(-0.4, 0.4, size=len(robot.idx.arm_qpos))
+        mujoco.mj_forward(m, d)
+        s = rb.sense(robot, d)
+        q, qd = rb.chain_angles(s), rb.chain_rates(s)
+        c, sn = np.cos(phi), np.sin(phi)
+        cp = np.array([[c, sn, 0], [-sn, c, 0], [0, 0, 1]]) @ (d.site_xpos[robot.idx.cp_site] - d.qpos[:3])
+        f = rng.normal(size=3) * 10.0
+        moment = cp[0] * f[1] - cp[1] * f[0]
+        assert float(base.human_yaw_torque(g, q, jnp.asarray(f))) == pytest.approx(moment, rel=1e-9, abs=1e-9)
+
+        def phi_dd(follow_yaw):
+            params = P.as_arrays(P.PAPER._replace(follow_yaw=follow_yaw))
+            return float(base.reference(g, params, q, qd, s.wheel_dot + s.q0_dot, s.phi_dot, jnp.zeros(4),
+                                        jnp.asarray(f), jnp.zeros(4)).phi_dd_ref)
+
+        off = phi_dd(0.0)
+        assert off == pytest.approx(float(base.configuration_acceleration(
+            P.as_arrays(P.PAPER), base.switching(P.PAPER, base.object_speed(
+                g, q, qd, K.platform_velocity(g, s.wheel_dot + s.q0_dot)[0], s.phi_dot)),
+            K.manipulability_grad_q5(g, *K.horizontal_arm(g, q), q[1], q[5]), s.phi_dot)), rel=1e-12, abs=1e-12)
+        assert phi_dd(2.5) - off == pytest.approx(2.5 * moment, rel=1e-9, abs=1e-9)
+
 def test_controller_at_rest_holds_the_robot(robot, controller):
     """Standing still with the object: torques equal the static holding torques, no command to move."""
     s = _sensors(robot, 0.0)

@@ -19,7 +19,14 @@ def test_defaults_resolve_for_cpu_and_gpu():
         assert cfg["tune"]["params"] == list(C.DEFAULT_PARAMS)
         for n in C.DEFAULT_PARAMS:  # every start lies strictly inside its bounds
             lo, hi = cfg["bounds"][n]
-            assert lo < getattr(P.PAPER, n) < hi
+            start = float(T.start_theta(getattr(P.PAPER, n), lo, hi))
+            assert lo < start < hi
+            if n in P.OFF_TERM_RANGES:  # off in the working gains: the search starts at its range's middle
+                assert getattr(P.PAPER, n) == 0.0 and (lo, hi) == P.OFF_TERM_RANGES[n]
+                assert start == pytest.approx((lo * hi) ** 0.5, rel=1e-12)
+                assert float(T.to_z(start, lo, hi)) == pytest.approx(0.0, abs=1e-12)
+            else:
+                assert start == getattr(P.PAPER, n)
     # both run CMA-ES: a CPU on the C engine over 20 s, a GPU on MJX (auto) over the whole task with a
     # population of 256 (16 scenarios: 6 generations)
     cpu, gpu = C.defaults(False)["tune"], C.defaults(True)["tune"]

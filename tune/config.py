@@ -68,6 +68,8 @@ def _default_bounds(name: str) -> tuple[float, float]:
         return (0.01, 0.3)
     if name == "alpha":
         return (10.0, 3000.0)
+    if name in P.OFF_TERM_RANGES:  # off in the working gains: no working value to span a decade about
+        return P.OFF_TERM_RANGES[name]
     lo, hi = P.BOUNDS[name]
     v = float(getattr(P.PAPER, name))
     return (max(v / 10, lo, 1e-6), min(v * 10, hi))
@@ -232,7 +234,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
         if lo < plo or hi > phi:
             raise ValueError(f"bounds.{n} = [{lo:g}, {hi:g}] leaves the parameter's range [{plo:g}, {phi:g}]")
         start = float(getattr(base, n))
-        if not lo < start < hi:
+        if not lo < start < hi and start != 0.0:  # 0: a term the base leaves off, started at the middle
             raise ValueError(f"bounds.{n} = [{lo:g}, {hi:g}] does not hold the start value {start:g} (base {t['base']})")
         bounds[n] = [lo, hi]
     cfg["bounds"] = bounds

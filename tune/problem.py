@@ -73,7 +73,7 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
     low = np.array([cfg["bounds"][n][0] for n in names])
     high = np.array([cfg["bounds"][n][1] for n in names])
     base = P.as_arrays(P.BASES[t["base"]])
-    z0 = T.to_z(np.array([float(getattr(base, n)) for n in names]), low, high)
+    z0 = T.to_z(T.start_theta(np.array([float(getattr(base, n)) for n in names]), low, high), low, high)
     scen = scenarios if scenarios is not None else S.build(C.set_spec(cfg[section]), float(robot.geometry.gravity))
     buckets = length_buckets(robot, scen, t["horizon"])
     weights = cost.LossWeights(**cfg["weights"])
@@ -117,7 +117,8 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
 
     reference = None
     if weights.guard > 0 and with_reference:  # the base's own rollouts on the set, once: its balance on each scenario
-        ev = each_batch(params_of(jnp.asarray(z0)[None]), jax.tree.map(jnp.asarray, scen.scenarios))
+        # (the base itself, not the start: a term the base leaves off starts on, T.start_theta)
+        ev = each_batch(jax.tree.map(lambda a: jnp.asarray(a)[None], base), jax.tree.map(jnp.asarray, scen.scenarios))
         reference = cost.Reference(balance=np.asarray(ev.metrics.balance_rms)[0], v_ratio=np.asarray(ev.metrics.v_ratio_loss)[0])
     return Problem(names, low, high, base, z0, scen, buckets, gradient, t["engine"], evaluate_batch, reference)
 

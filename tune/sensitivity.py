@@ -17,11 +17,14 @@ COLUMNS = ("force_rms", "force_peak", "balance_rms", "pitch_rate_rms", "v_ratio"
 
 
 def one_at_a_time(names, base, low, high, factor: float):
-    """[(param, factor, value)] and the (1 + 2 len(names), len(names)) values: the base's, then each
-    parameter divided and multiplied by `factor`, kept strictly inside (low, high)."""
+    """[(param, factor, value)] and the (1 + 2 len(names), len(names)) values: the search's start
+    (the base's, a term it leaves off at the middle of its bounds), then each parameter divided and
+    multiplied by `factor`, kept strictly inside (low, high)."""
     import numpy as np
 
-    theta0 = np.array([float(getattr(base, n)) for n in names])
+    from tune import transform as T
+
+    theta0 = T.start_theta(np.array([float(getattr(base, n)) for n in names]), low, high)  # the search's start
     labels, thetas = [("base", 1.0, float("nan"))], [theta0]
     for j, n in enumerate(names):
         for f in (1.0 / factor, factor):

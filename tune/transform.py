@@ -20,6 +20,13 @@ def to_params(z: jax.Array, low: jax.Array, high: jax.Array) -> jax.Array:
     return jnp.clip(theta, low, high)  # exp(log) can round one ulp past an end
 
 
+def start_theta(theta: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Where a search starts: the base's value, or the geometric middle of the bounds (z = 0) where
+    the base leaves a term off (0: params.OFF_TERM_RANGES), which no z reaches."""
+    theta, low, high = (np.asarray(a, float) for a in (theta, low, high))
+    return np.where(theta == 0.0, np.sqrt(low * high), theta)
+
+
 def to_z(theta: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """z(theta), the inverse (numpy; theta strictly inside its bounds)."""
     theta, low, high = (np.asarray(a, float) for a in (theta, low, high))
@@ -29,4 +36,4 @@ def to_z(theta: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     return np.log(u) - np.log1p(-u)
 
 
-__all__ = ["to_params", "to_z"]
+__all__ = ["start_theta", "to_params", "to_z"]

@@ -1,6 +1,7 @@
 """Control of the mobile platform (III-B, III-C): the switching function, configuration control by
 the manipulability measure, body stabilisation on the simplified double inverted pendulum, and the
-platform's translational following of the human (a design choice; the paper leaves it open)."""
+platform's following of the human (a design choice; the paper leaves it open): translational
+along the heading, and in yaw where `follow_yaw` is on."""
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -39,6 +40,20 @@ def configuration_acceleration(params: Params, k: jax.Array, dv_dq5: jax.Array, 
     (stopped: heading across it), as Fig. 13 reports.
     """
     return k * params.config_kp * dv_dq5 - params.config_kv * phi_dot
+
+
+def human_yaw_torque(geom: K.Geometry, q: jax.Array, f_hum: jax.Array) -> jax.Array:
+    """The RTOB's human force's moment about the platform's vertical axis, N m: (x_3rd x F_hum)_z
+    in Sigma_R, the force acting at the control point (the passive wrist passes no yaw moment)."""
+    cp = K.control_point(geom, q)
+    return cp[0] * f_hum[1] - cp[1] * f_hum[0]
+
+
+def yaw_following(params: Params, tau_hum: jax.Array) -> jax.Array:
+    """The yaw half of the following law (not in the paper): phi'' += follow_yaw tau_hum, the
+    platform turning toward the human's lateral pull as a body of yaw inertia 1 / follow_yaw would,
+    damped by eq. (34)'s K_v^phi. 0 (the paper's controller, the default): off."""
+    return params.follow_yaw * tau_hum
 
 
 def object_speed(geom: K.Geometry, q: jax.Array, q_dot: jax.Array, v_p: jax.Array, phi_dot: jax.Array) -> jax.Array:
@@ -95,7 +110,7 @@ def reference(
     l1, l2 = K.horizontal_arm(geom, q)
     v_man = K.manipulability(geom, l1, l2, q[1], q[5], reading)
     dv = K.manipulability_grad_q5(geom, l1, l2, q[1], q[5], reading)
-    phi_dd = configuration_acceleration(params, k, dv, phi_dot)
+    phi_dd = configuration_acceleration(params, k, dv, phi_dot) + yaw_following(params, human_yaw_torque(geom, q, f_hum))
 
     # body stabilisation, eqs. (36)-(38), on the pendulum evaluated where the robot is
     l_g, q_g = K.second_pendulum(geom, q)
@@ -110,7 +125,8 @@ def reference(
 
     g0, dg0 = jax.jvp(body_force, (q[0],), (jnp.ones_like(q[0]),))  # forward mode: one scalar input
     pend = K.pendulum_model(geom, q[0], q_g, l_g, i_g)
-    # following law (not in the paper): an admittance to the human's force along the heading
+    # following law (not in the paper): an admittance to the human's force along the heading (and
+    # in yaw, above: yaw_following)
     a_des = (f_hum[0] - params.follow_d * v_p) / params.follow_m
     # the pitch whose steady state (q0'' = q_G'' = 0 in eq. 36) accelerates the platform at a_des:
     # 2 M'_0r a / R + g'_0(q0_cmd) = 0, one Newton step from the current pitch (dg0 < 0: unstable)

@@ -29,6 +29,10 @@ class Params(NamedTuple):
     # follow_m a_p = F_hum,x - follow_d v_p, reached by leaning the body (q0_cmd of eq. 38).
     follow_m: float = 10.0  # kg
     follow_d: float = 10.0  # N s/m
+    # and, where on, in yaw: phi'' of eq. (34) gains follow_yaw (x_3rd x F_hum)_z, the platform turning
+    # toward the human's lateral pull like a body of yaw inertia 1 / follow_yaw (base.yaw_following).
+    # 0: off, the paper's controller (Table IV and the working gains); the tuner may turn it on.
+    follow_yaw: float = 0.0  # 1/(kg m^2)
     # The load (object and human, RTOB) enters the body row g'_0 of eq. (38) through this low-pass:
     # unfiltered, the arm's inertial reaction to the wheels closes a fast loop that diverges.
     load_bandwidth: float = 5.0  # rad/s
@@ -51,12 +55,18 @@ PAPER = TABLE_IV._replace(config_kp=1.0e4, config_kv=60.0)
 # Left out: q0_weight, not a gain but the weight that keeps the passive pendulum joint out of the
 # arm's redundancy resolution (eq. 8); any value >= 1e4 is effectively infinite.
 TUNABLE = ("posture_kp", "posture_kv", "wheel_kp", "wheel_kv", "config_kp", "config_kv", "g_dob", "g_rob",
-           "imp_m", "imp_d", "imp_k", "v_a", "alpha", "follow_m", "follow_d", "load_bandwidth")
+           "imp_m", "imp_d", "imp_k", "v_a", "alpha", "follow_m", "follow_d", "follow_yaw", "load_bandwidth")
 # The tuner's default set: every tunable gain. `python -m tune.sensitivity` (each gain /3 and x3 on
 # the default run's training set) shows posture_kp/kv, g_dob, g_rob and imp_m moving the loss by
 # under 4 % and the wheel gains setting the balance, but the default runs that left them out did
 # worse on the held-out set (README, "Which parameters are tuned"), so the default keeps them all.
 DEFAULT_TUNED = TUNABLE
+
+# Where the working gains leave a term off (0), the range a search or a sweep spans instead of a
+# decade about the working value: follow_yaw from a yaw inertia of 10 kg m^2 to one of 0.01 kg m^2
+# (the robot's own about its axle, from the MJCF, lies between); a search starts at its geometric
+# middle (tune.transform.start_theta). README, "The yaw following".
+OFF_TERM_RANGES: dict[str, tuple[float, float]] = {"follow_yaw": (0.1, 100.0)}
 
 # The named starting points: the untuned fields of a tuning run or a sweep, by name.
 BASES = {"paper": PAPER, "table-iv": TABLE_IV}
@@ -79,6 +89,7 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "imp_k": (0.0, 1.0e4),
     "follow_m": (0.5, 500.0),
     "follow_d": (0.0, 1.0e3),
+    "follow_yaw": (0.0, 1.0e3),
     "load_bandwidth": (0.01, 500.0),
     "q0_weight": (1.0, 1.0e8),
 }
@@ -142,4 +153,4 @@ def batch_size(params: Params) -> int:
     return int(values.pop())
 
 
-__all__ = ["BASES", "DEFAULT_TUNED", "TUNABLE", "Params", "PAPER", "TABLE_IV", "BOUNDS", "FIELDS", "validate", "from_dict", "as_arrays", "stack", "batch_size"]
+__all__ = ["BASES", "DEFAULT_TUNED", "OFF_TERM_RANGES", "TUNABLE", "Params", "PAPER", "TABLE_IV", "BOUNDS", "FIELDS", "validate", "from_dict", "as_arrays", "stack", "batch_size"]
