@@ -87,8 +87,13 @@ TUNE_DEFAULTS: dict[str, Any] = {
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
 PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
-# The CPU's size: CMA-ES on MuJoCo's C engine over the paper's whole scenario with two randomised
-# partners, 7 generations of 12; judged by tune.evaluate on the whole scenario and held-out sets.
+# The CPU's size: CMA-ES on MuJoCo's C engine over the paper's whole scenario with six randomised
+# partners, each carrying its own drawn trajectory (scenarios.random_trajectory: creeps to 0.45 m/s
+# carries, half of them turning) over its own length, 7 generations of 12; judged by tune.evaluate
+# on the whole scenario, the held-out set and the partner range. Drawn, not the paper's walk, since
+# the yaw following (d8d98ad): on the walk the search's gains fell in the partner range's fast
+# 2.5 kg carry and the held-out 0.5 m/s one, which no walk asks for; drawn, they fell nowhere
+# (README, "The CPU default"). Before the yaw following drawn partners did worse at this budget.
 # Seven, not the nine before the balance guard: with the guard's reference rollouts (about 1.5
 # minutes to the first generation) nine took 17.6 minutes in one of this 2-core machine's slow hours
 # (86 s a generation against 66 in a fast one); seven fit the 15 asked there (README, "The CPU default").
@@ -107,9 +112,11 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # much as that run's whole force saving on the paper's scenario (17.5 to 1.9 N RMS: 3.1), so a
 # candidate that balances worse than the base ranks behind one that does not.
 SEARCH_WEIGHTS = {"balance_scale": 0.02, "guard": 30.0}
-CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 7 * 12 * 3, "start_spread": 0.5},
+CPU_PARTNERS = 6
+CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 7 * 12 * (1 + CPU_PARTNERS),
+                     "start_spread": 0.5},
             "weights": SEARCH_WEIGHTS,
-            "scenarios": {"names": ["paper"], "n_random": 2, **PARTNERS},
+            "scenarios": {"names": ["paper"], "n_random": CPU_PARTNERS, "trajectories": "random", **PARTNERS},
             "evaluate": {"n_random": 2}}
 # A GPU takes the full size: CMA-ES on MJX over the paper's whole scenario and 15 partners, 256
 # candidates a generation (4,096 rollouts in one batch: 66 s a generation on one H200), 6 generations.
