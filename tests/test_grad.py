@@ -20,15 +20,17 @@ REL_TOL = 0.05  # 5% relative ...
 FLOOR = 1e-4  # ... unless |dL/dz| is below FLOOR x the largest (a near-zero sensitivity)
 FD_STEP = 1e-5  # in z (the tuner's coordinates)
 MODES_REL_TOL = 1e-6
-POINTS = {
+POINTS = {  # "paper": the tuner's start (the working gains; follow_yaw, off in them, at its range's middle)
     "paper": P.PAPER,
-    "softer": P.PAPER._replace(wheel_kp=600.0, wheel_kv=45.0, imp_k=150.0, alpha=120.0, v_a=0.1, g_dob=40.0),
-    "stiffer": P.PAPER._replace(posture_kp=1200.0, imp_m=1.5, imp_d=30.0, follow_m=8.0, config_kp=2e4, g_rob=80.0),
+    "softer": P.PAPER._replace(wheel_kp=600.0, wheel_kv=45.0, imp_k=150.0, alpha=120.0, v_a=0.1, g_dob=40.0,
+                               follow_yaw=1.0),
+    "stiffer": P.PAPER._replace(posture_kp=1200.0, imp_m=1.5, imp_d=30.0, follow_m=8.0, config_kp=2e4, g_rob=80.0,
+                                follow_yaw=10.0),
 }
 
 
 def _z(problem, params):
-    theta = np.array([float(getattr(params, n)) for n in problem.names])
+    theta = T.start_theta(np.array([float(getattr(params, n)) for n in problem.names]), problem.low, problem.high)
     return T.to_z(theta, problem.low, problem.high)
 
 

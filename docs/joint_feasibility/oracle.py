@@ -42,7 +42,7 @@ SETS = {"paper": S.build(S.SetSpec(), gravity), "held_out": S.build(S.held_out(n
         "partners": S.partner_range(gravity)}
 RUNS = {k: c_loop.make_batch_rollout(robot, sim.n_steps_for(robot, st.duration)) for k, st in SETS.items()}
 ROWS = {k: [sim.n_steps_for(robot, d) // sim.DECIMATION for d in st.durations] for k, st in SETS.items()}
-names = list(P.DEFAULT_TUNED)
+names = [n for n in P.DEFAULT_TUNED if n != "follow_yaw"]  # the sixteen it ran with, before the yaw following
 low = np.array([C.DEFAULT_BOUNDS[n][0] for n in names])
 high = np.array([C.DEFAULT_BOUNDS[n][1] for n in names])
 start = json.loads((HERE.parent / "tune_cpu_guard" / "best_params.json").read_text())["tuned"]

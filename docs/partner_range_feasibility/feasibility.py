@@ -37,7 +37,7 @@ gravity = float(robot.geometry.gravity)
 partners = S.partner_range(gravity)
 hard = [i for i, label in enumerate(partners.labels) if label.startswith("carry") and label.endswith("2.5kg")]
 carries = jax.tree.map(lambda a: np.asarray(a)[hard], partners.scenarios)
-names = list(P.DEFAULT_TUNED)
+names = [n for n in P.DEFAULT_TUNED if n != "follow_yaw"]  # the sixteen it ran with, before the yaw following
 low = np.array([C.DEFAULT_BOUNDS[n][0] for n in names])
 high = np.array([C.DEFAULT_BOUNDS[n][1] for n in names])
 run = c_loop.make_batch_rollout(robot, sim.n_steps_for(robot, max(partners.durations[i] for i in hard)))
