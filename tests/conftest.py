@@ -141,7 +141,9 @@ def tuner_step(tuner_problem):
     return run
 
 
-FORWARD_NAMES = ("wheel_kp", "v_a", "imp_d", "follow_m")  # forward mode costs a rollout per parameter
+# forward mode costs a rollout per parameter; follow_yaw among them so that both problems start it
+# where the tuner does (off in the paper's gains, at its range's middle once tuned: T.start_theta)
+FORWARD_NAMES = ("wheel_kp", "v_a", "imp_d", "follow_m", "follow_yaw")
 
 
 @pytest.fixture(scope="session")
