@@ -87,7 +87,6 @@ def test_switching_function_is_eq_35():
         assert float(base.switching(params, jnp.asarray(v))) == pytest.approx((1 - e) / (1 + e), abs=1e-12)
 
 
-
 def test_yaw_following_adds_the_human_moment_to_eq_34(robot):
     """phi''_ref is eq. (34) plus follow_yaw times the human force's moment about the platform's
     vertical axis, (x_3rd x F)_z in Sigma_R, with x_3rd where MuJoCo puts the control point (site
@@ -119,6 +118,7 @@ def test_yaw_following_adds_the_human_moment_to_eq_34(robot):
                 g, q, qd, K.platform_velocity(g, s.wheel_dot + s.q0_dot)[0], s.phi_dot)),
             K.manipulability_grad_q5(g, *K.horizontal_arm(g, q), q[1], q[5]), s.phi_dot)), rel=1e-12, abs=1e-12)
         assert phi_dd(2.5) - off == pytest.approx(2.5 * moment, rel=1e-9, abs=1e-9)
+
 
 def test_controller_at_rest_holds_the_robot(robot, controller):
     """Standing still with the object: torques equal the static holding torques, no command to move."""
