@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from tune import transform as T
 from twmm_jax import cost
 from twmm_jax import engine as E
 from twmm_jax import grad as G
@@ -241,7 +242,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
         if lo < plo or hi > phi:
             raise ValueError(f"bounds.{n} = [{lo:g}, {hi:g}] leaves the parameter's range [{plo:g}, {phi:g}]")
         start = float(getattr(base, n))
-        if not lo < start < hi and start != 0.0:  # 0: a term the base leaves off, started at the middle
+        if not lo < float(T.start_theta(start, lo, hi)) < hi:  # a term the base leaves off (0) starts at the middle
             raise ValueError(f"bounds.{n} = [{lo:g}, {hi:g}] does not hold the start value {start:g} (base {t['base']})")
         bounds[n] = [lo, hi]
     cfg["bounds"] = bounds

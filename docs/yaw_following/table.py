@@ -25,8 +25,7 @@ robot = rb.load()
 gravity = float(robot.geometry.gravity)
 cpu = C.resolve(C.defaults(False))
 SETS = {"paper": S.stack([human.scenario("paper")], ["paper"]),
-        "held_out": S.build(S.SetSpec(**{**cpu["evaluate"], "names": tuple(cpu["evaluate"]["names"]),
-                                         "mass_range": tuple(cpu["evaluate"]["mass_range"])}), gravity),
+        "held_out": S.build(C.set_spec(cpu["evaluate"]), gravity),
         "partners": S.partner_range(gravity)}
 run = c_loop.make_batch_rollout(robot, sim.n_steps_for(robot, max(s.duration for s in SETS.values())))
 params = P.stack([P.as_arrays(P.PAPER._replace(follow_yaw=v)) for v in values])
