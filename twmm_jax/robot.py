@@ -259,6 +259,26 @@ def chain_rates(s: Sensors) -> jax.Array:
     return jnp.concatenate([s.q0_dot[None], s.q_dot])
 
 
+def _level(q_arm: jax.Array, q0: jax.Array) -> jax.Array:
+    """q_arm with q4 set so that the 3rd link is horizontal at body pitch q0 (eq. 24)."""
+    return q_arm.at[3].set(-(q0 + q_arm[1] + q_arm[2]))
+
+
+def balanced_pitch(geom: kinematics.Geometry, q_arm: jax.Array, payload_mass: jax.Array | float = 0.0) -> jax.Array:
+    """The body pitch q0 that balances the robot with q4 levelling the 3rd link (q_arm's own q4 is
+    replaced): the fixed point of kinematics.balance_pitch and _level, 50 iterations from q0 = 0
+    (it contracts fast: q4 moves the COG little). Pure JAX, for jit and vmap."""
+    def iterate(_, q0):
+        return kinematics.balance_pitch(geom, _level(q_arm, q0), payload_mass)
+
+    return jax.lax.fori_loop(0, 50, iterate, jnp.zeros((), q_arm.dtype))
+
+
+# compiled once: called eagerly, the 50 iterations dispatch each of balance_pitch's ops one by one
+# (about 3.5 s a call on the 2-core CPU, paid by every closed loop built: rest_qpos_fn calls it twice)
+_balanced_pitch_jit = jax.jit(balanced_pitch)
+
+
 def rest_qpos(robot: Robot, *, pitch: float | None = None, phi: float = 0.0, payload_mass: float = 0.0) -> np.ndarray:
     """qpos of the 'rest' keyframe, balanced, with the 3rd link horizontal, heading phi.
 
@@ -271,11 +291,8 @@ def rest_qpos(robot: Robot, *, pitch: float | None = None, phi: float = 0.0, pay
     qpos = np.array(m.key_qpos[key])
     i = robot.idx
     q_arm = np.array(qpos[list(i.arm_qpos)])
-    q0 = 0.0 if pitch is None else pitch
-    for _ in range(50):  # contracts fast: q4 moves the COG little
-        q_arm[3] = -(q0 + q_arm[1] + q_arm[2])
-        if pitch is None:
-            q0 = float(kinematics.balance_pitch(robot.geometry, jnp.asarray(q_arm), payload_mass))
+    q0 = pitch if pitch is not None else float(
+        _balanced_pitch_jit(robot.geometry, jnp.asarray(q_arm), jnp.asarray(payload_mass, jnp.result_type(float))))
     q_arm[3] = -(q0 + q_arm[1] + q_arm[2])
     qpos[list(i.arm_qpos)] = q_arm
     qpos[i.root_qpos + 3 : i.root_qpos + 7] = yaw_pitch_quat(phi, q0)
@@ -303,15 +320,8 @@ def rest_qpos_fn(robot: Robot):
 
     def qpos_of(payload_mass: jax.Array) -> jax.Array:
         dtype = jnp.result_type(float)
-        def iterate(_, q0):  # as rest_qpos: contracts fast
-            return kinematics.balance_pitch(geom, level(q0), payload_mass)
-
-        def level(q0):  # q4 with the 3rd link horizontal
-            q_arm = jnp.asarray(base[arm], dtype)
-            return q_arm.at[3].set(-(q0 + q_arm[1] + q_arm[2]))
-
-        q0 = jax.lax.fori_loop(0, 50, iterate, jnp.zeros((), dtype))
-        q_arm = level(q0)
+        q0 = balanced_pitch(geom, jnp.asarray(base[arm], dtype), payload_mass)
+        q_arm = _level(jnp.asarray(base[arm], dtype), q0)
         quat = jnp.stack([jnp.cos(q0 / 2), 0.0 * q0, jnp.sin(q0 / 2), 0.0 * q0])  # Ry(q0), heading 0
         qpos = jnp.asarray(base, dtype).at[jnp.array(arm)].set(q_arm)
         qpos = qpos.at[i.root_qpos + 3 : i.root_qpos + 7].set(quat)
