@@ -112,15 +112,21 @@ def geometry_from_model(m) -> Geometry:
     )
 
 
+# the cross-product matrix [a]x_ij = sum_k _SKEW[i, j, k] a_k (minus the Levi-Civita symbol)
+_SKEW = np.zeros((3, 3, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):  # [a]x_ij = -a_k, [a]x_ji = a_k, (i, j, k) cyclic
+    _SKEW[_i, _j, _k], _SKEW[_j, _i, _k] = -1.0, 1.0
+
+
 def _axis_rotation(axis: jax.Array, angle: jax.Array) -> jax.Array:
     """Rotation by `angle` about a unit `axis` (Rodrigues)."""
-    k = jnp.array(
-        [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]],
-        dtype=angle.dtype,
-    )
+    # a product with a constant tensor, not jnp.array of the axis' entries: the same numbers (each
+    # entry is one of +-a_k plus exact zeros) in one fused op, traced in a fraction of the time
+    k = (jnp.asarray(_SKEW, angle.dtype) * axis.astype(angle.dtype)).sum(-1)
     return jnp.eye(3, dtype=angle.dtype) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
 
 
+@jax.jit
 def joint_frames(geom: Geometry, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Frames after each chain joint in Sigma_R, eq. (3).
 
