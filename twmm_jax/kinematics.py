@@ -126,6 +126,8 @@ def _axis_rotation(axis: jax.Array, angle: jax.Array) -> jax.Array:
     return jnp.eye(3, dtype=angle.dtype) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
 
 
+# jitted: the controller's step calls it 39 times; its jaxpr is traced once and reused inside a
+# trace (compiled into the caller's program as before: benchmarks/NOTES.md, 10)
 @jax.jit
 def joint_frames(geom: Geometry, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Frames after each chain joint in Sigma_R, eq. (3).
