@@ -116,6 +116,7 @@ def geometry_from_model(m) -> Geometry:
 _SKEW = np.zeros((3, 3, 3))
 for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):  # [a]x_ij = -a_k, [a]x_ji = a_k, (i, j, k) cyclic
     _SKEW[_i, _j, _k], _SKEW[_j, _i, _k] = -1.0, 1.0
+del _i, _j, _k
 
 
 def _axis_rotation(axis: jax.Array, angle: jax.Array) -> jax.Array:

@@ -320,8 +320,9 @@ def rest_qpos_fn(robot: Robot):
 
     def qpos_of(payload_mass: jax.Array) -> jax.Array:
         dtype = jnp.result_type(float)
-        q0 = balanced_pitch(geom, jnp.asarray(base[arm], dtype), payload_mass)
-        q_arm = _level(jnp.asarray(base[arm], dtype), q0)
+        q_key = jnp.asarray(base[arm], dtype)
+        q0 = balanced_pitch(geom, q_key, payload_mass)
+        q_arm = _level(q_key, q0)
         quat = jnp.stack([jnp.cos(q0 / 2), 0.0 * q0, jnp.sin(q0 / 2), 0.0 * q0])  # Ry(q0), heading 0
         qpos = jnp.asarray(base, dtype).at[jnp.array(arm)].set(q_arm)
         qpos = qpos.at[i.root_qpos + 3 : i.root_qpos + 7].set(quat)
