@@ -41,6 +41,22 @@ def test_host_loop_equals_the_rollout_in_xla(robot, c_rollout, scenario):
     assert falls == [False, False, True]  # the check covers a fall
 
 
+def test_batches_of_two_lengths_in_one_loop_give_each_ones_own_trace(robot, scenario):
+    """run.many steps two batches in one loop, the shorter stopping at its own end: each trace is
+    the one its batch gives alone, bit for bit (the same parts and calls, interleaved)."""
+    params, scenarios = _items(scenario)
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *xs)  # noqa: E731
+    first = (stack([P.as_arrays(p) for p in params[:2]]), stack(scenarios[:2]), SHORT_STEPS)
+    second = (stack([P.as_arrays(p) for p in params[1::-1]]), stack(scenarios[:1] * 2), SHORT_STEPS // 2)
+    run = c_loop.make_batch_rollout(robot, SHORT_STEPS)
+    together = run.many([first, second])
+    for (p, sc, n), tr in zip([first, second], together):
+        alone = run(p, sc, n_steps=n)
+        assert tr.t.shape == (2, n // 10)
+        for name, a, b in zip(tr._fields, tr, alone):
+            np.testing.assert_array_equal(a, b, err_msg=name)
+
+
 def test_bad_batches_are_errors(robot, scenario):
     with pytest.raises(ValueError, match="groups must be a positive"):
         c_loop.make_batch_rollout(robot, SHORT_STEPS, groups=0)

@@ -79,23 +79,27 @@ def _upright_change(m, i: int, paper: int, cols) -> dict[str, Any]:
     return {"upright": int(both.sum()), "burden_vs_paper_upright": change}
 
 
-def _traces(robot, cfg, batch, sset, engine: str, seconds: float):
-    """The rollouts' traces (candidates x scenarios) of one scenario set on one engine over `seconds`."""
+def _traces(robot, cfg, batch, sets, engine: str) -> list:
+    """The rollouts' traces (candidates x scenarios) of each of [(scenario set, seconds), ...] on one
+    engine, each set over its seconds: on the C engine every set's in one host loop (twmm_jax.c_loop)."""
     import jax
     import jax.numpy as jnp
 
     from twmm_jax import sim
     from twmm_jax.control import controller as ctl
 
-    n_steps = sim.n_steps_for(robot, seconds)
+    jobs = [(jax.tree.map(jnp.asarray, sset.scenarios), sim.n_steps_for(robot, seconds)) for sset, seconds in sets]
     controller = ctl.make(robot, ctl.Design(**cfg["controller"]))
-    scenarios = jax.tree.map(jnp.asarray, sset.scenarios)
-    if engine == "c":  # every (candidate, scenario) in one host-driven loop (twmm_jax.c_loop)
+    if engine == "c":  # every (candidate, scenario) of every set in one host-driven loop
         from twmm_jax import c_loop
 
-        return c_loop.over_set(c_loop.make_batch_rollout(robot, n_steps, controller=controller), batch, scenarios)
-    rollout = sim.make_rollout(robot, n_steps, engine=engine, controller=controller)
-    return jax.device_get(jax.jit(jax.vmap(jax.vmap(rollout, in_axes=(None, 0)), in_axes=(0, None)))(batch, scenarios))
+        run = c_loop.make_batch_rollout(robot, max(n for _, n in jobs), controller=controller)
+        return c_loop.over_sets(run, [(batch, scenarios, n) for scenarios, n in jobs])
+    out = []
+    for scenarios, n_steps in jobs:
+        rollout = sim.make_rollout(robot, n_steps, engine=engine, controller=controller)
+        out.append(jax.device_get(jax.jit(jax.vmap(jax.vmap(rollout, in_axes=(None, 0)), in_axes=(0, None)))(batch, scenarios)))
+    return out
 
 
 def _run(robot, cfg, batch, sset, engine: str, seconds: float):
@@ -103,7 +107,7 @@ def _run(robot, cfg, batch, sset, engine: str, seconds: float):
     from twmm_jax import batch as B
     from twmm_jax import cost, sim
 
-    tr = _traces(robot, cfg, batch, sset, engine, seconds)
+    (tr,) = _traces(robot, cfg, batch, [(sset, seconds)], engine)
     return B.evaluation_over_rows(tr, robot.dt * sim.DECIMATION, [tr.t.shape[2]] * tr.t.shape[1],
                                   cost.LossWeights(**cfg["weights"]))
 
@@ -172,13 +176,16 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
     # groups of about the same length share a batch (one compiled function each): fewer padded steps;
     # with a horizon every rollout runs it, so all groups share one batch (one compilation)
     rows, per_scenario = [], []
-    for bucket in ([tuple(sets)] if horizon else _buckets(sets)):
+    buckets = [tuple(sets)] if horizon else _buckets(sets)
+    stacked = []
+    for bucket in buckets:
         labels = [(grp, label) for grp in bucket for label in sets[grp].labels]
         items = [jax.tree.map(lambda a, i=i: a[i], sets[grp].scenarios) for grp in bucket for i in range(sets[grp].size)]
         own = [sets[grp].durations[i] for grp in bucket for i in range(sets[grp].size)]
-        every = S.stack(items, [f"{grp}:{label}" for grp, label in labels], durations=own)
+        stacked.append((labels, S.stack(items, [f"{grp}:{label}" for grp, label in labels], durations=own)))
+    traces = _traces(robot, cfg, batch, [(every, horizon or every.duration) for _, every in stacked], engine)
+    for bucket, (labels, every), tr in zip(buckets, stacked, traces):
         groups_of = np.array([grp for grp, _ in labels])
-        tr = _traces(robot, cfg, batch, every, engine, horizon or every.duration)
         # each scenario over its own length (a batch runs to its longest), or all over the horizon
         own_rows = [tr.t.shape[2]] * every.size if horizon else [
             sim.n_steps_for(robot, d) // sim.DECIMATION for d in every.durations]

@@ -97,19 +97,22 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
         return G.combine([g(z, base, part(scenarios, idx), part(reference, idx))
                           for g, (idx, _) in zip(gradients, buckets)], [len(idx) for idx, _ in buckets])
 
-    if t["engine"] == "c":  # one compiled host loop, run to each bucket's horizon
+    if t["engine"] == "c":  # one compiled host loop stepping every bucket, each to its own horizon
         one = B.make_evaluate_batch(robot, buckets[0][1], weights=weights, engine="c", design=design)
-        each_batches = [lambda p, sc, ref, n=n: one(p, sc, ref, n_steps=n) for _, n in buckets]
+
+        def each_bucket(params, scenarios, reference):
+            return one.many([(params, part(scenarios, idx), part(reference, idx), n) for idx, n in buckets])
     else:  # MJX compiles the horizon in: one program per bucket
-        each_batches = [B.make_evaluate_batch(robot, n, weights=weights, engine=t["engine"], design=design)
-                        for _, n in buckets]
+        runs = [B.make_evaluate_batch(robot, n, weights=weights, engine=t["engine"], design=design) for _, n in buckets]
+
+        def each_bucket(params, scenarios, reference):
+            return [run(params, part(scenarios, idx), part(reference, idx)) for run, (idx, _) in zip(runs, buckets)]
     aggregate = jax.jit(jax.vmap(B.aggregate))
     params_of = jax.jit(jax.vmap(lambda z: G.with_values(base, names, z_to_theta(z))))
     order = np.argsort(np.concatenate([idx for idx, _ in buckets]))  # the buckets' columns back in the set's order
 
     def each_batch(params: P.Params, scenarios: human.Scenario, reference: Any = None) -> B.Evaluation:
-        evs = [jax.device_get(run(params, part(scenarios, idx), part(reference, idx)))
-               for run, (idx, _) in zip(each_batches, buckets)]
+        evs = jax.device_get(each_bucket(params, scenarios, reference))
         return jax.tree.map(lambda *a: np.concatenate(a, axis=1)[:, order], *evs)
 
     def evaluate_batch(z: jax.Array, scenarios: human.Scenario, reference: Any) -> B.Evaluation:

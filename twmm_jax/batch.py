@@ -138,7 +138,8 @@ def make_evaluate_batch(
     """evaluate(params, scenarios, reference=None) -> Evaluation with leading axes (B, S): each of a
     batch of B Params (leading axis B) on each of a stacked set of S scenarios (reference: None, or
     one per scenario, as cost.loss_terms). On the C engine evaluate(..., n_steps=M) runs M steps
-    instead, through the same compiled loop (on MJX the horizon is compiled in: build another).
+    instead, through the same compiled loop (on MJX the horizon is compiled in: build another), and
+evaluate.many([(params, scenarios, reference, n_steps), ...]) runs several sets in one loop.
 
     On MuJoCo's C engine its B x S rollouts run in one host-driven loop (twmm_jax.c_loop, 1.4 to 1.7
     times as fast a step on the 2-core CPU as the callback inside XLA's loop) and are reduced in one
@@ -161,6 +162,15 @@ def make_evaluate_batch(
         P.batch_size(params)  # a one-line error for a bad batch
         return reduce(c_loop.over_set(run, params, scenarios, n_steps=n_steps), reference)
 
+    def many(jobs) -> list[Evaluation]:
+        """evaluate's of several [(params, scenarios, reference, n_steps), ...] in one host loop
+        (c_loop.over_sets): each what evaluate(params, scenarios, reference, n_steps) gives."""
+        for params, *_ in jobs:
+            P.batch_size(params)
+        traces = c_loop.over_sets(run, [(params, scenarios, n) for params, scenarios, _, n in jobs])
+        return [reduce(tr, reference) for tr, (_, _, reference, _) in zip(traces, jobs)]
+
+    evaluate.many = many
     return evaluate
 
 

@@ -2,6 +2,7 @@
 
     run = c_loop.make_batch_rollout(robot, n_steps)         # the paper's controller, 10-step trace rows
     trace = run(params, scenarios)                           # both batched (leading axis N): numpy Trace
+    short, long = run.many([(p1, s1, 3000), (p2, s2, 10000)])  # batches of two lengths in one loop
 
 The same closed loop as `sim.make_rollout(robot, n_steps, engine="c")` (the same `sim.closed_loop`
 parts: the same trace, tests/test_c_loop.py), driven differently: there the physics is a
@@ -11,7 +12,9 @@ one call of the C stepper, from Python. On this project's 2-core CPU the callbac
 costs two to three times what the stepper costs alone, and this loop steps a batch of 36 to 72
 1.4 to 1.7 times as fast (benchmarks/NOTES.md, 9). With `groups=2` the batch is stepped in two halves:
 one half's jitted call runs on XLA's thread (JAX dispatches it asynchronously) while the other
-half's physics steps on this one.
+half's physics steps on this one. `run.many` steps several batches (of different lengths) in one
+loop, each in its own parts: a small batch's calls, whose time is mostly fixed costs, overlap a
+large one's physics instead of running alone after it.
 
 Forward only and not traceable (a Python loop of n_steps): the black-box tuners, tune.evaluate,
 tune.compare and tune.sensitivity call it where they would jit a vmapped `sim.make_rollout(engine="c")`
@@ -104,7 +107,8 @@ def make_batch_rollout(
                              jax.jit(jax.vmap(jax.vmap(rows))), out_like)
         return compiled[key]
 
-    def run(params, scenarios, n_steps: int = n_steps) -> sim.Trace:
+    def prepare(params, scenarios, n_steps: int) -> _Job:
+        """A job's parts started from rest, each with its first action (nothing stepped yet)."""
         if n_steps <= 0 or n_steps % decimation:
             raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
         leaves = jax.tree.leaves((params, scenarios))
@@ -116,50 +120,96 @@ def make_batch_rollout(
         size = -(-n // g)
         item = lambda tree, i: jax.tree.map(lambda x: jnp.asarray(x)[i], tree)  # noqa: E731
         start_b, advance_b, unravel_rows, out_like = functions(item(params, 0), item(scenarios, 0))
-        fixed, state, packed = [], [], []
+        job = _Job(n, n_steps, n_steps // decimation, size, unravel_rows)
         for lo in range(0, g * size, size):  # the last part padded with the batch's last item
             idx = np.minimum(np.arange(lo, lo + size), n - 1)
             f, s0 = start_b(item(params, idx), item(scenarios, idx))
             s0, _, p0 = advance_b(f, s0, jnp.zeros((size,) + out_like.shape, out_like.dtype), False)  # the first action
-            fixed.append(f), state.append(s0), packed.append(p0)
-        rows = None
-        pending: list = [None] * g
-        n_rows = n_steps // decimation
+            job.parts.append(_Part(job, len(job.parts), advance_b, f, s0, p0))
+        return job
 
-        def keep(i, r, row):
-            nonlocal rows
-            row = np.asarray(row)
-            if rows is None:
-                rows = np.empty((g * size, n_rows, row.shape[-1]), row.dtype)
-            rows[i * size:(i + 1) * size, r] = row
+    def many(jobs) -> list[sim.Trace]:
+        """The traces of several batches, [(params, scenarios, n_steps), ...], stepped in one loop:
+        every part of every job in turn each step (one part's jitted call runs while the next one's
+        physics steps), a job's parts stopping at its own n_steps. Each trace is what
+        run(params, scenarios, n_steps) gives (the same parts, the same calls)."""
+        started = [prepare(*job) for job in jobs]
+        parts = [part for job in started for part in job.parts]
+        done = 0
+        for until in sorted({job.n_steps for job in started}):  # the parts still running, from `done` to `until`
+            live = [part for part in parts if part.job.n_steps >= until]
+            for step in range(done, until):
+                for part in live:
+                    out = stepper(np.asarray(part.packed))  # waits for this part's last call; the others run meanwhile
+                    if part.pending is not None:
+                        part.keep(*part.pending)
+                        part.pending = None
+                    part.state, row, part.packed = part.advance(part.fixed, part.state, out, True)
+                    if (step + 1) % decimation == 0:
+                        part.pending = ((step + 1) // decimation - 1, row)
+            done = until
+        for part in parts:
+            if part.pending is not None:
+                part.keep(*part.pending)
+        return [jax.tree.map(lambda x, n=job.n: np.asarray(x)[:n], job.unravel_rows(job.rows)) for job in started]
 
-        for step in range(n_steps):
-            for i in range(g):
-                out = stepper(np.asarray(packed[i]))  # waits for part i's last call; the others run meanwhile
-                if pending[i] is not None:
-                    keep(i, *pending[i])
-                    pending[i] = None
-                state[i], row, packed[i] = advance_b(fixed[i], state[i], out, True)
-                if (step + 1) % decimation == 0:
-                    pending[i] = ((step + 1) // decimation - 1, row)
-        for i in range(g):
-            if pending[i] is not None:
-                keep(i, *pending[i])
-        return jax.tree.map(lambda x: np.asarray(x)[:n], unravel_rows(rows))
+    def run(params, scenarios, n_steps: int = n_steps) -> sim.Trace:
+        return many([(params, scenarios, n_steps)])[0]
 
+    run.many = many
     run.parts = functions  # (params item, scenario item) -> the jitted (start, advance, rows) and the output shape
     run.stepper = stepper
     return run
 
 
+class _Job:
+    """One batch of a loop: its size, horizon, trace rows (filled as its parts step) and parts."""
+
+    def __init__(self, n: int, n_steps: int, n_rows: int, size: int, unravel_rows: Callable):
+        self.n, self.n_steps, self.n_rows, self.size, self.unravel_rows = n, n_steps, n_rows, size, unravel_rows
+        self.parts: list[_Part] = []
+        self.rows: np.ndarray | None = None
+
+
+class _Part:
+    """One part of a job's batch: its compiled advance, its flat constants and state, the stepper's
+    next input and the trace row waiting to be kept (index, row) once its call is done."""
+
+    def __init__(self, job: _Job, index: int, advance: Callable, fixed, state, packed):
+        self.job, self.index, self.advance, self.fixed, self.state, self.packed = job, index, advance, fixed, state, packed
+        self.pending = None
+
+    def keep(self, r: int, row) -> None:
+        job, row = self.job, np.asarray(row)
+        if job.rows is None:
+            job.rows = np.empty((len(job.parts) * job.size, job.n_rows, row.shape[-1]), row.dtype)
+        job.rows[self.index * job.size:(self.index + 1) * job.size, r] = row
+
+
 def over_set(run: Callable[..., sim.Trace], params, scenarios, **kw) -> sim.Trace:
     """run's traces of each of a batch of B Params (leading axis B) on each of a stacked set of S
     scenarios, in one loop of B x S rollouts: a Trace with leading axes (B, S) (kw: run's, n_steps)."""
+    (each, every), unpair = _pairs(params, scenarios)
+    return unpair(run(each, every, **kw))
+
+
+def over_sets(run: Callable[..., sim.Trace], jobs) -> list[sim.Trace]:
+    """over_set's traces of several [(params, scenarios, n_steps), ...] in one loop (run.many): the
+    scenario sets of different lengths a tuner evaluates each generation, each to its own n_steps,
+    in one loop rather than one after the other (benchmarks/NOTES.md, 11)."""
+    paired = [(_pairs(params, scenarios), n_steps) for params, scenarios, n_steps in jobs]
+    traces = run.many([(each, every, n_steps) for ((each, every), _), n_steps in paired])
+    return [unpair(tr) for ((_, unpair), _), tr in zip(paired, traces)]
+
+
+def _pairs(params, scenarios):
+    """(each, every): the B x S items (i * S + j: params i on scenario j), and the function giving a
+    trace of them leading axes (B, S)."""
     b = {np.shape(x)[0] for x in jax.tree.leaves(params)}.pop()
     s = {np.shape(x)[0] for x in jax.tree.leaves(scenarios)}.pop()
-    each = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), s, axis=0), params)  # item i * S + j: (i, j)
+    each = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x), s, axis=0), params)
     every = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (b,) + (1,) * (jnp.ndim(x) - 1)), scenarios)
-    return jax.tree.map(lambda x: x.reshape((b, s) + x.shape[1:]), run(each, every, **kw))
+    return (each, every), lambda trace: jax.tree.map(lambda x: x.reshape((b, s) + x.shape[1:]), trace)
 
 
-__all__ = ["OVERLAP_FROM", "make_batch_rollout", "over_set"]
+__all__ = ["OVERLAP_FROM", "make_batch_rollout", "over_set", "over_sets"]
