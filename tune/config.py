@@ -90,14 +90,15 @@ TUNE_DEFAULTS: dict[str, Any] = {
 PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # The CPU's size: CMA-ES on MuJoCo's C engine over the paper's whole scenario with six randomised
 # partners, each carrying its own drawn trajectory (scenarios.random_trajectory: creeps to 0.45 m/s
-# carries, half of them turning) over its own length, 7 generations of 12; judged by tune.evaluate
+# carries, half of them turning) over its own length, 8 generations of 12; judged by tune.evaluate
 # on the whole scenario, the held-out set and the partner range. Drawn, not the paper's walk, since
 # the yaw following (d8d98ad): on the walk the search's gains fell in the partner range's fast
 # 2.5 kg carry and the held-out 0.5 m/s one, which no walk asks for; drawn, they fell nowhere
 # (README, "The CPU default"). Before the yaw following drawn partners did worse at this budget.
-# Seven, not the nine before the balance guard: with the guard's reference rollouts (about 1.5
-# minutes to the first generation) nine took 17.6 minutes in one of this 2-core machine's slow hours
-# (86 s a generation against 66 in a fast one); seven fit the 15 asked there (README, "The CPU default").
+# Eight: what the 15 minutes asked hold on this 2-core machine in a fast hour since the buckets share
+# one host loop (c_loop.over_sets, benchmarks/NOTES.md 11). Before it seven did (13.4 minutes; nine,
+# before the balance guard's reference rollouts, took 17.6 in a slow hour); in a slow hour neither
+# fits (README, "The CPU default").
 # The whole scenario, not its first 20 s: gains tuned on 20 s fell after them (at 26.9 s on the
 # paper's scenario; README, "The CPU default"). MJX's gradient on this CPU runs at ~1 % of the C
 # engine's speed (README, "Tuning").
@@ -114,7 +115,7 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # candidate that balances worse than the base ranks behind one that does not.
 SEARCH_WEIGHTS = {"balance_scale": 0.02, "guard": 30.0}
 CPU_PARTNERS = 6
-CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 7 * 12 * (1 + CPU_PARTNERS),
+CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 8 * 12 * (1 + CPU_PARTNERS),
                      "start_spread": 0.5},
             "weights": SEARCH_WEIGHTS,
             "scenarios": {"names": ["paper"], "n_random": CPU_PARTNERS, "trajectories": "random", **PARTNERS},
