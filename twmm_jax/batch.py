@@ -139,7 +139,7 @@ def make_evaluate_batch(
     batch of B Params (leading axis B) on each of a stacked set of S scenarios (reference: None, or
     one per scenario, as cost.loss_terms). On the C engine evaluate(..., n_steps=M) runs M steps
     instead, through the same compiled loop (on MJX the horizon is compiled in: build another), and
-evaluate.many([(params, scenarios, reference, n_steps), ...]) runs several sets in one loop.
+    evaluate.many([(params, scenarios, reference, n_steps), ...]) runs several sets in one loop.
 
     On MuJoCo's C engine its B x S rollouts run in one host-driven loop (twmm_jax.c_loop, 1.4 to 1.7
     times as fast a step on the 2-core CPU as the callback inside XLA's loop) and are reduced in one
