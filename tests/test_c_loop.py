@@ -23,13 +23,21 @@ def _items(scenario):
     return params, scenarios
 
 
-def test_host_loop_equals_the_rollout_in_xla(robot, c_rollout, scenario):
+@pytest.fixture(scope="module")
+def two_part_run(robot):
+    """The loop stepping a batch in two parts: one compilation for this module's batches of three."""
+    return c_loop.make_batch_rollout(robot, SHORT_STEPS, groups=2)
+
+
+def _stack(xs):
+    return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *xs)
+
+
+def test_host_loop_equals_the_rollout_in_xla(two_part_run, c_rollout, scenario):
     """Three items stepped in two parts (the second padded): each item's trace equals its rollout
     inside XLA's loop, the fallen one (frozen after its fall) too."""
     params, scenarios = _items(scenario)
-    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *xs)  # noqa: E731
-    trace = c_loop.make_batch_rollout(robot, SHORT_STEPS, groups=2)(
-        stack([P.as_arrays(p) for p in params]), stack(scenarios))
+    trace = two_part_run(_stack([P.as_arrays(p) for p in params]), _stack(scenarios))
     assert trace.t.shape == (3, SHORT_STEPS // 10)
     falls = []
     for i, (p, sc) in enumerate(zip(params, scenarios)):
@@ -41,18 +49,16 @@ def test_host_loop_equals_the_rollout_in_xla(robot, c_rollout, scenario):
     assert falls == [False, False, True]  # the check covers a fall
 
 
-def test_batches_of_two_lengths_in_one_loop_give_each_ones_own_trace(robot, scenario):
+def test_batches_of_two_lengths_in_one_loop_give_each_ones_own_trace(two_part_run, scenario):
     """run.many steps two batches in one loop, the shorter stopping at its own end: each trace is
     the one its batch gives alone, bit for bit (the same parts and calls, interleaved)."""
     params, scenarios = _items(scenario)
-    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *xs)  # noqa: E731
-    first = (stack([P.as_arrays(p) for p in params[:2]]), stack(scenarios[:2]), SHORT_STEPS)
-    second = (stack([P.as_arrays(p) for p in params[1::-1]]), stack(scenarios[:1] * 2), SHORT_STEPS // 2)
-    run = c_loop.make_batch_rollout(robot, SHORT_STEPS)
-    together = run.many([first, second])
+    first = (_stack([P.as_arrays(p) for p in params]), _stack(scenarios), SHORT_STEPS)
+    second = (_stack([P.as_arrays(p) for p in params[::-1]]), _stack(scenarios[:1] * 3), SHORT_STEPS // 2)
+    together = two_part_run.many([first, second])
     for (p, sc, n), tr in zip([first, second], together):
-        alone = run(p, sc, n_steps=n)
-        assert tr.t.shape == (2, n // 10)
+        alone = two_part_run(p, sc, n_steps=n)
+        assert tr.t.shape == (3, n // 10)
         for name, a, b in zip(tr._fields, tr, alone):
             np.testing.assert_array_equal(a, b, err_msg=name)
 
