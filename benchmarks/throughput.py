@@ -5,6 +5,8 @@ Each row names the device, batch, horizon, precision, mode and the command. Mode
 - c-closed-loop: the same closed loop around MuJoCo's C engine (engine="c": the controller vmapped
   in JAX, one callback per time step stepping the whole batch; `--c-threads` the stepper's threads);
 - c-stepper: that callback alone (the physics and its per-item packing, no controller);
+- controller: the controller's step alone (controller.step jitted and vmapped over the batch, in a
+  scan of one call a step, the sensed pose moving a little each step so that nothing is hoisted);
 - grad-reverse / grad-forward: the gradient of the loss over the tunable gains, vmapped over the batch;
 - mjx-open-loop: mjx.step alone replaying a recorded control sequence (physics only);
 - c-rollout: mujoco.rollout on all CPU threads replaying the same sequence (native MuJoCo);
@@ -24,6 +26,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batches", default="1,256,1024,4096", help="comma-separated batch sizes (MJX closed loop)")
     ap.add_argument("--c-batches", default="", help="batch sizes for the C-engine closed loop ('' for none)")
     ap.add_argument("--stepper-batches", default="", help="batch sizes for the C engine's stepper alone (physics, no controller)")
+    ap.add_argument("--controller-batches", default="", help="batch sizes for the controller's step alone")
     ap.add_argument("--c-threads", default="1", help="comma-separated thread counts of the C engine's stepper")
     ap.add_argument("--grad-batches", default="256", help="batch sizes for the gradient rows ('' for none)")
     ap.add_argument("--grad-modes", default="reverse", help="comma-separated gradient modes: reverse, forward")
@@ -96,6 +99,10 @@ def main(argv=None) -> int:
         for k in [int(x) for x in args.c_threads.split(",") if x]:
             rows.append(_stepper_row(robot, b, k, min(n, 500), command))
             print(json.dumps(rows[-1]), flush=True)
+
+    for b in [int(x) for x in args.controller_batches.split(",") if x]:
+        rows.append(_controller_row(robot, b, min(n, 2000), args.precision, command))
+        print(json.dumps(rows[-1]), flush=True)
 
     open_batches = [int(x) for x in args.open_loop_batches.split(",") if x]
     if open_batches:
@@ -187,6 +194,47 @@ def _stepper_row(robot, batch, threads, steps, command):
     return dict(device=f"cpu: {os.cpu_count()} cores, {threads} stepper thread{'s' if threads > 1 else ''}", batch=batch,
                 horizon_steps=steps, precision="float64", mode="c-stepper", compile_s=0.0, run_s=round(run, 3),
                 steps_per_s=batch * steps / run, peak_bytes=None, command=command)
+
+
+def _controller_row(robot, batch, steps, precision, command):
+    """The controller's step alone: `steps` steps of a batch of the working gains varied by 10 %, the
+    sensed pose (the rest pose) moved by 1e-6 rad a step, in one compiled scan."""
+    import os
+
+    import jax
+    import jax.numpy as jnp
+
+    from twmm_jax import engine as E
+    from twmm_jax import sim
+    from twmm_jax import robot as rb
+    from twmm_jax.control import controller as ctl
+    from twmm_jax.control import params as P
+
+    controller = ctl.make(robot)
+    s0 = rb.sense(robot, E.make(robot, "c").rest(sim.rest_qpos(robot)))
+    params = varied_params(batch)
+    # each robot its own pose (a step of the sensors shared by the batch would be computed once)
+    s0 = jax.tree.map(lambda x: x + 1e-6 * jnp.arange(batch, dtype=x.dtype).reshape((batch,) + (1,) * jnp.ndim(x)), s0)
+    state = jax.vmap(controller.init)(params, s0)
+
+    def loop(params, state):
+        def body(carry, i):
+            state, acc = carry
+            s = s0._replace(q0=s0.q0 + 1e-6 * i, q=s0.q + 1e-6 * i, q_dot=s0.q_dot + 1e-6 * i)  # noqa: B023
+            tau, state, _ = jax.vmap(controller.step)(params, state, s)
+            return (state, acc + tau.sum()), None
+        return jax.lax.scan(body, (state, jnp.zeros((), s0.q.dtype)), jnp.arange(steps, dtype=s0.q.dtype))[0][1]
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(loop).lower(params, state).compile()
+    jax.block_until_ready(compiled(params, state))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(params, state))
+    run = time.perf_counter() - t0
+    return dict(device=f"cpu: {os.cpu_count()} cores", batch=batch, horizon_steps=steps, precision=precision,
+                mode="controller", compile_s=round(first - run, 2), run_s=round(run, 3), steps_per_s=batch * steps / run,
+                us_per_robot_step=round(run / (batch * steps) * 1e6, 2), peak_bytes=None, command=command)
 
 
 def _open_loop(robot, sc, n, batches, native_batches, device_name, precision, command, peak_memory):

@@ -202,6 +202,13 @@ def _all_functions(g):
         "link_com_jacobian": lambda q: K.link_com_jacobian(g, q)[1],
         "kinetic_q_gradient": lambda q: K.kinetic_q_gradient(g, q, jnp.concatenate([q[:2], q])),
         "gravity_torques": lambda q: K.gravity_torques(g, q),
+        "momentum": lambda q: K.momentum(g, q, jnp.concatenate([q[:2], q])),
+        "arm_inertia_diagonal": lambda q: K.arm_inertia_diagonal(g, q),
+        "second_pendulum_gradient": lambda q: K.second_pendulum_gradient(g, q),
+        "pitch_gravity_derivative": lambda q: K.pitch_gravity_derivative(g, q),
+        "jacobian_m_q0_derivative": lambda q: K.jacobian_m_q0_derivative(g, q),
+        "end_effector_velocity": lambda q: jnp.stack(K.end_effector_velocity(g, q, q + 0.1)),
+        "solve_small": lambda q: K.solve_small(K.jacobian_m(g, q + 0.3)[:, 1:4], q[:3]),
     }
 
 
@@ -244,8 +251,10 @@ def _pendulum_by_autodiff(geom, q0, q_g, l_g, i_g):
 
 def test_closed_forms_equal_autodiff(robot):
     """The controller's closed forms against automatic differentiation at random poses: the links'
-    COM Jacobians (jacfwd of link_coms), dT/dq (grad of 1/2 v^T M v), g (grad of the potential) and
-    the pendulum's M', g' (hessian and grad of its Lagrangian)."""
+    COM Jacobians (jacfwd of link_coms), dT/dq (grad of 1/2 v^T M v), M v, T and diag M against the
+    mass matrix, the end-effector's velocity (jvp), dq_G/dq, dg'_0/dq0 and dJ_m[:, 0]/dq0 (grad,
+    jacfwd), the small solver (jnp.linalg.solve), g (grad of the potential) and the pendulum's M',
+    g' (hessian and grad of its Lagrangian)."""
     g = robot.geometry
     rng = np.random.default_rng(7)
     for _ in range(10):
@@ -253,6 +262,26 @@ def test_closed_forms_equal_autodiff(robot):
         np.testing.assert_allclose(K.link_com_jacobian(g, q)[1], jax.jacfwd(lambda qq: K.link_coms(g, qq))(q), atol=JAC_TOL)
         kinetic = jax.grad(lambda qq: 0.5 * v @ K.chain_mass_matrix(g, qq) @ v)(q)
         np.testing.assert_allclose(K.kinetic_q_gradient(g, q, v), kinetic, atol=1e-10)
+        np.testing.assert_allclose(K.momentum(g, q, v), K.chain_mass_matrix(g, q) @ v, atol=1e-10)
+        np.testing.assert_allclose(K.kinetic_energy(g, q, v), 0.5 * v @ K.chain_mass_matrix(g, q) @ v, atol=1e-10)
+        np.testing.assert_allclose(K.arm_inertia_diagonal(g, q), jnp.diagonal(K.chain_mass_matrix(g, q))[3:7], atol=1e-12)
+        qd = jnp.asarray(rng.normal(size=7))
+        ee, ee_dot = jax.jvp(lambda qq: K.end_effector(g, qq), (q,), (qd,))
+        np.testing.assert_allclose(jnp.stack(K.end_effector_velocity(g, q, qd)), jnp.stack([ee, ee_dot]), atol=1e-12)
+        np.testing.assert_allclose(K.second_pendulum_gradient(g, q), jax.grad(lambda qq: K.second_pendulum(g, qq)[1])(q),
+                                   atol=1e-10)
+
+        def body_gravity(q0):  # g'_0 with the arm's joints held, q_G and l_G following q0
+            qq = q.at[0].set(q0)
+            l_g, q_g = K.second_pendulum(g, qq)
+            return K.pendulum_model(g, q0, q_g, l_g).gravity[2]
+
+        np.testing.assert_allclose(K.pitch_gravity_derivative(g, q), jax.grad(body_gravity)(q[0]), atol=1e-10)
+        np.testing.assert_allclose(K.jacobian_m_q0_derivative(g, q),
+                                   jax.jacfwd(lambda q0: K.jacobian_m(g, q.at[0].set(q0))[:, 0])(q[0]), atol=1e-12)
+        a = K.jacobian_m(g, q)[:, 1:4] + jnp.eye(3)
+        np.testing.assert_allclose(K.solve_small(a, v[:3]), jnp.linalg.solve(a, v[:3]), rtol=1e-10)
+        np.testing.assert_allclose(K.matvec(a, v[:3]), a @ v[:3], atol=1e-14)
         potential = jax.grad(lambda qq: g.gravity * jnp.sum(g.link_mass * K.link_coms(g, qq)[:, 2]))(q)
         np.testing.assert_allclose(K.gravity_torques(g, q), potential, atol=1e-10)
         l_g, q_g = K.second_pendulum(g, q)

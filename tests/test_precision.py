@@ -1,4 +1,5 @@
 """precision.py: the x64 switch, and the read-only persistent compilation cache of this process."""
+import os
 import subprocess
 import sys
 
@@ -39,4 +40,20 @@ def test_deterministic_sets_xla_flags_before_the_start_and_refuses_after():
             "exec('try:\\n p.set_deterministic(False)\\nexcept RuntimeError as e: print(\\'refused\\')')")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.splitlines()[-2:] == ["--xla_dump_to=/dev/null --xla_gpu_deterministic_ops=true True", "refused"]
+    assert r.stdout.splitlines()[-2:] == [
+        "--xla_dump_to=/dev/null --xla_cpu_use_fusion_emitters=false --xla_gpu_deterministic_ops=true True", "refused"]
+
+
+@pytest.mark.parametrize("given, expected", [
+    ("", "--xla_cpu_use_fusion_emitters=false"),
+    ("--xla_dump_to=/dev/null", "--xla_dump_to=/dev/null --xla_cpu_use_fusion_emitters=false"),
+    ("--xla_cpu_use_fusion_emitters=true", "--xla_cpu_use_fusion_emitters=true"),  # the user's own choice kept
+])
+def test_importing_the_package_selects_the_cpu_loop_emitter_unless_told(given, expected):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if given:
+        env["XLA_FLAGS"] = given
+    r = subprocess.run([sys.executable, "-c", "import os, twmm_jax; print(os.environ['XLA_FLAGS'])"],
+                       capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[-1] == expected

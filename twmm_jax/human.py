@@ -167,18 +167,21 @@ def desired(sc: Scenario, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array
     """Desired displacement, velocity and acceleration of the object at time t (from its start).
 
     Exact for piecewise-linear velocity: the position is the integral, the acceleration the slope.
+    Each segment k contributes its time spent so far, c_k = clip(t - t_k, 0, dt_k): the velocity
+    v_0 + sum_k slope_k c_k, the position sum_k v_k c_k + slope_k c_k^2 / 2, the acceleration the
+    slope of the segment t is in (the last one from its start on). Sums over the knots, not a search
+    and a gather: elementwise under vmap.
     """
     tk, vk = sc.t_knots, sc.v_knots
     t = jnp.clip(t, tk[0], tk[-1])
-    i = jnp.clip(jnp.searchsorted(tk, t, side="right") - 1, 0, tk.shape[0] - 2)
     dt_seg = tk[1:] - tk[:-1]
     slope = (vk[1:] - vk[:-1]) / dt_seg[:, None]
-    seg_dist = 0.5 * (vk[1:] + vk[:-1]) * dt_seg[:, None]
-    start = jnp.concatenate([jnp.zeros((1, 2), vk.dtype), jnp.cumsum(seg_dist, 0)])[:-1]
-    tau = t - tk[i]
-    vel = vk[i] + slope[i] * tau
-    pos = start[i] + vk[i] * tau + 0.5 * slope[i] * tau**2
-    return pos, vel, slope[i]
+    spent = jnp.clip(t - tk[:-1], 0.0, dt_seg)[:, None]
+    last = jnp.arange(dt_seg.shape[0]) == dt_seg.shape[0] - 1
+    inside = ((t >= tk[:-1]) & ((t < tk[1:]) | last))[:, None]
+    vel = vk[0] + (slope * spent).sum(0)
+    pos = (vk[:-1] * spent + 0.5 * slope * spent**2).sum(0)
+    return pos, vel, jnp.where(inside, slope, 0.0).sum(0)
 
 
 def hand_mass(sc: Scenario) -> jax.Array:
@@ -221,7 +224,7 @@ def object_yaw(cp: jax.Array, ee: jax.Array, cp_vel: jax.Array, ee_vel: jax.Arra
     r = ee[:2] - cp[:2]
     dr = ee_vel[:2] - cp_vel[:2]
     psi = jnp.arctan2(r[1], r[0])
-    return psi, (r[0] * dr[1] - r[1] * dr[0]) / jnp.maximum(r @ r, 1e-12)
+    return psi, (r[0] * dr[1] - r[1] * dr[0]) / jnp.maximum(r[0] * r[0] + r[1] * r[1], 1e-12)
 
 
 def yaw_torque(sc: Scenario, psi0: jax.Array, psi: jax.Array, psi_dot: jax.Array) -> jax.Array:
@@ -238,9 +241,14 @@ def object_roll(axis: jax.Array, up: jax.Array, omega: jax.Array) -> tuple[jax.A
     +axis, 0 when `up` is as high as it can be.
     """
     z = jnp.zeros_like(axis).at[2].set(1.0)
-    n = z - (z @ axis) * axis
-    n = n / jnp.linalg.norm(n)
-    return jnp.arctan2(up @ jnp.cross(axis, n), up @ n), omega @ axis
+    n = z - axis[2] * axis
+    n = n / jnp.sqrt(_dot(n, n))
+    return jnp.arctan2(_dot(up, jnp.cross(axis, n)), _dot(up, n)), _dot(omega, axis)
+
+
+def _dot(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a . b of two 3-vectors, entry by entry (elementwise under vmap)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def roll_torque(r0: jax.Array, r: jax.Array, r_dot: jax.Array) -> jax.Array:

@@ -8,6 +8,21 @@ import jax
 
 DEFAULT_CACHE_DIR = pathlib.Path(os.environ.get("TWMM_JAX_CACHE", pathlib.Path.home() / ".cache" / "twmm_jax" / "xla"))
 
+# XLA:CPU's legacy loop emitter, not its fusion emitters: the controller's step, elementwise
+# arithmetic on each robot's scalars (kinematics.py), runs 2 to 3 times faster with it on this
+# project's CPU (benchmarks/NOTES.md, 12). Set here, when twmm_jax is first imported, since XLA reads
+# XLA_FLAGS once, when its first backend starts; a user's own setting of the flag is kept.
+CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _use_cpu_loop_emitter() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + CPU_FUSION_FLAG).strip()
+
+
+_use_cpu_loop_emitter()
+
 
 def set_precision(precision: str) -> None:
     """Use 'float32' or 'float64' for every array created afterwards (JAX's x64 switch)."""

@@ -212,16 +212,17 @@ def sense(robot: Robot, d: mjx.Data) -> Sensors:
     quat = qpos[i.root_qpos + 3 : i.root_qpos + 7]
     q0, phi = pitch_yaw(quat)
     omega_body = qvel[i.root_qvel + 3 : i.root_qvel + 6]
-    omega_world = _quat_to_mat(quat) @ omega_body
+    r = _quat_to_mat(quat)
+    at = lambda x, idx: jnp.stack([x[k] for k in idx])  # noqa: E731  (static slices, not a gather)
     return Sensors(
         q0=q0,
         q0_dot=omega_body[1],
         phi=phi,
-        phi_dot=omega_world[2],
-        wheel=qpos[jnp.array(i.wheel_qpos)],
-        wheel_dot=qvel[jnp.array(i.wheel_qvel)],
-        q=qpos[jnp.array(i.arm_qpos)],
-        q_dot=qvel[jnp.array(i.arm_qvel)],
+        phi_dot=r[2, 0] * omega_body[0] + r[2, 1] * omega_body[1] + r[2, 2] * omega_body[2],  # z of R w
+        wheel=at(qpos, i.wheel_qpos),
+        wheel_dot=at(qvel, i.wheel_qvel),
+        q=at(qpos, i.arm_qpos),
+        q_dot=at(qvel, i.arm_qvel),
     )
 
 
@@ -235,7 +236,7 @@ def truth(robot: Robot, d: mjx.Data) -> Truth:
     cvel = jnp.asarray(d.cvel)
     com = jnp.asarray(d.subtree_com)[i.base_body]
     velocity = lambda body, p: cvel[body, 3:] + jnp.cross(cvel[body, :3], p - com)  # noqa: E731
-    unit = lambda v: v / jnp.linalg.norm(v)  # noqa: E731
+    unit = lambda v: v / jnp.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])  # noqa: E731
     return Truth(
         base_pos=jnp.asarray(d.qpos)[i.root_qpos : i.root_qpos + 3],
         base_vel=qvel[i.root_qvel : i.root_qvel + 3],

@@ -40,17 +40,20 @@ def reference(
     Args:
       geom: robot geometry.
       params: controller parameters.
-      q, q_dot: (7,) chain angles and rates [q0..q6] (q0 from the IMU, the rest encoders).
+      q, q_dot: (7,) chain angles and rates [q0..q6] (q0 from the IMU, the rest encoders); q may be
+        their kinematics.Chain.
       f_hat: (3,) estimated human force at the control point in Sigma_R (RTOB), N.
       x_rest: (3,) rest point of the control point in Sigma_R, m.
     """
-    jac = K.jacobian_m(geom, q)
-    x = K.control_point(geom, q)
-    x_dot = jac @ q_dot[:5]
+    c = K.chain(geom, q)
+    q = c.q
+    jac = K.jacobian_m(geom, c)
+    x = K.control_point(geom, c)
+    x_dot = K.matvec(jac, q_dot[:5])
     xdd_ref = impedance_acceleration(params, f_hat, x - x_rest, x_dot)
     theta = q[0] + q[2] + q[3] + q[4]  # eq. (24)
     theta_dot = q_dot[0] + q_dot[2] + q_dot[3] + q_dot[4]
     null = jnp.zeros(5, q.dtype).at[4].set(posture_acceleration(params, theta, theta_dot))
     weight = jnp.stack([params.q0_weight, 1.0, 1.0, 1.0, 1.0]).astype(q.dtype)  # W of eq. (8)
-    qdd_m = K.ik_acceleration(jac, K.jacobian_m_dot_qdot(geom, q, q_dot), xdd_ref, null, weight)
+    qdd_m = K.ik_acceleration(jac, K.jacobian_m_dot_qdot(geom, c, q_dot), xdd_ref, null, weight)
     return ArmReference(qdd_ref=qdd_m[1:], qdd_m=qdd_m, x=x, x_dot=x_dot, xdd_ref=xdd_ref, theta_3rd=theta)

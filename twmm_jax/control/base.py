@@ -61,7 +61,7 @@ def object_speed(geom: K.Geometry, q: jax.Array, q_dot: jax.Array, v_p: jax.Arra
 
     Velocity in the (yaw-aligned) robot frame: v_p x + phi' z x p_ee + J_ee q'.
     """
-    p_ee, v_arm = jax.jvp(lambda qq: K.end_effector(geom, qq), (q,), (q_dot,))
+    p_ee, v_arm = K.end_effector_velocity(geom, q, q_dot)
     vx = v_p - phi_dot * p_ee[1] + v_arm[0]
     vy = phi_dot * p_ee[0] + v_arm[1]
     return K.planar_norm(jnp.stack([vx, vy, 0.0 * vx]))
@@ -93,7 +93,7 @@ def reference(
     Args:
       geom: robot geometry.
       params: controller parameters.
-      q, q_dot: (7,) chain angles and rates [q0..q6].
+      q, q_dot: (7,) chain angles and rates [q0..q6]; q may be their kinematics.Chain.
       wheel_rates: (2,) absolute wheel rates [right, left] (encoder + body pitch rate), rad/s.
       phi_dot: yaw rate (IMU), rad/s.
       load: (4,) low-passed load at the control point (RTOB): force in Sigma_R (N), pitch moment (N m).
@@ -101,30 +101,29 @@ def reference(
       arm_qdd: (4,) the arm's q1''..q4'' references.
       reading: the reading of V in eq. (33), 'det' (as printed) or 'sqrt' (kinematics.manipulability).
     """
+    c = K.chain(geom, q)  # one evaluation of the chain for every quantity below
+    q = c.q
     r, w = geom.wheel_radius, geom.tread
     v_p, _ = K.platform_velocity(geom, wheel_rates)
 
     # configuration control, eqs. (33)-(35)
-    v_obj = object_speed(geom, q, q_dot, v_p, phi_dot)
+    v_obj = object_speed(geom, c, q_dot, v_p, phi_dot)
     k = switching(params, v_obj)
-    l1, l2 = K.horizontal_arm(geom, q)
+    l1, l2 = K.horizontal_arm(geom, c)
     v_man = K.manipulability(geom, l1, l2, q[1], q[5], reading)
     dv = K.manipulability_grad_q5(geom, l1, l2, q[1], q[5], reading)
-    phi_dd = configuration_acceleration(params, k, dv, phi_dot) + yaw_following(params, human_yaw_torque(geom, q, f_hum))
+    phi_dd = configuration_acceleration(params, k, dv, phi_dot) + yaw_following(params, human_yaw_torque(geom, c, f_hum))
 
     # body stabilisation, eqs. (36)-(38), on the pendulum evaluated where the robot is
-    l_g, q_g = K.second_pendulum(geom, q)
-    i_g = K.manipulator_inertia(geom, q)
+    l_g, q_g = K.second_pendulum(geom, c)
+    i_g = K.manipulator_inertia(geom, c)
 
-    def body_force(q0):
-        """g'_0 minus the estimated load's generalised force on q0 (the human's and the object's)."""
-        qq = q.at[0].set(q0)
-        lg, qg = K.second_pendulum(geom, qq)
-        q0_load = K.jacobian_m(geom, qq)[:, 0] @ load[:3] + jnp.cos(qq[1]) * load[3]
-        return K.pendulum_model(geom, q0, qg, lg, i_g).gravity[2] - q0_load
-
-    g0, dg0 = jax.jvp(body_force, (q[0],), (jnp.ones_like(q[0]),))  # forward mode: one scalar input
     pend = K.pendulum_model(geom, q[0], q_g, l_g, i_g)
+    # g'_0 less the estimated load's generalised force on q0 (the human's and the object's), and its
+    # derivative along q0 (the arm's joints held), in closed form
+    j0 = K.jacobian_m(geom, c)[:, 0]
+    g0 = pend.gravity[2] - (K.matvec(load[None, :3], j0)[0] + jnp.cos(q[1]) * load[3])
+    dg0 = K.pitch_gravity_derivative(geom, c) - K.matvec(load[None, :3], K.jacobian_m_q0_derivative(geom, c))[0]
     # following law (not in the paper): an admittance to the human's force along the heading (and
     # in yaw, above: yaw_following)
     a_des = (f_hum[0] - params.follow_d * v_p) / params.follow_m
@@ -132,8 +131,7 @@ def reference(
     # 2 M'_0r a / R + g'_0(q0_cmd) = 0, one Newton step from the current pitch (dg0 < 0: unstable)
     q0_cmd = q[0] - (2.0 * pend.mass[2, 0] * a_des / r + g0) / dg0
     # q_G'' from the arm's references (velocity terms neglected): dq_G/dq along [0, q1..4'', 0, 0]
-    direction = jnp.zeros_like(q).at[1:5].set(arm_qdd)
-    qg_dd = jax.jvp(lambda qq: K.second_pendulum(geom, qq)[1], (q,), (direction,))[1]
+    qg_dd = K.matvec(arm_qdd[None], K.second_pendulum_gradient(geom, c)[1:5])[0]
     total = stabilisation_sum(params, pend, q[0], q_dot[0], q0_cmd, qg_dd, g0)
     diff = w / r * phi_dd  # theta_r'' - theta_l'' = (W / R) phi'', from eq. (13)
     wheel_qdd = jnp.stack([0.5 * (total + diff), 0.5 * (total - diff)])

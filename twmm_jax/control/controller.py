@@ -132,16 +132,19 @@ def nominal_inertia(geom: K.Geometry, q: jax.Array) -> jax.Array:
     """J_n of the six actuated joints: the pendulum's wheel inertia, the arm's diagonal inertia.
 
     The wheels' share is M'_rr of eq. (20): one wheel's acceleration moves the whole robot.
+    q: the chain's angles or their kinematics.Chain.
     """
+    q = K.chain(geom, q)
     l_g, q_g = K.second_pendulum(geom, q)
-    pend = K.pendulum_model(geom, q[0], q_g, l_g, K.manipulator_inertia(geom, q))
-    arm_diag = jnp.diagonal(K.chain_mass_matrix(geom, q))[3:7]
+    pend = K.pendulum_model(geom, q.q[0], q_g, l_g, K.manipulator_inertia(geom, q))
+    arm_diag = K.arm_inertia_diagonal(geom, q)
     return jnp.concatenate([jnp.stack([pend.mass[0, 0], pend.mass[1, 1]]), arm_diag])
 
 
 def wrench_jacobian(geom: K.Geometry, q: jax.Array) -> jax.Array:
     """(4, 4): q1'..q4' -> [control point velocity (Sigma_R), pitch rate of the 3rd link]."""
-    pitch_row = jnp.array([0.0, 1.0, 1.0, 1.0], q.dtype)  # q1 turns about z, normal to the pitch axis
+    q = K.chain(geom, q)
+    pitch_row = jnp.array([0.0, 1.0, 1.0, 1.0], q.q.dtype)  # q1 turns about z, normal to the pitch axis
     return jnp.concatenate([K.jacobian_m(geom, q)[:, 1:5], pitch_row[None]])
 
 
@@ -153,16 +156,18 @@ def _generalised_rates(geom: K.Geometry, s: Sensors) -> jax.Array:
 
 def _arm_momentum(geom: K.Geometry, q: jax.Array, v: jax.Array) -> jax.Array:
     """q1..q4 rows of the inertia over [x_p, phi, q0..q6] times the rates: the RTOB's inertial model."""
-    return K.chain_mass_matrix(geom, q)[3:7] @ v
+    return K.momentum(geom, q, v)[3:7]
 
 
-def _arm_model_torque(geom: K.Geometry, q: jax.Array, v: jax.Array) -> jax.Array:
-    """What the RTOB's model explains at q1..q4 besides dp/dt: gravity less dT/dq (Lagrange).
+def _rtob_model(geom: K.Geometry, q: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The RTOB's model of q1..q4 (Lagrange): the momenta p = M v, and what it explains besides
+    dp/dt, gravity less dT/dq (both in closed form: kinematics.kinetic_terms).
 
     The dT/dq term carries the centrifugal forces of the platform's turn and of the arm's own
     motion, which the observer would otherwise report as the human's force.
     """
-    return K.gravity_torques(geom, q)[1:5] - K.kinetic_q_gradient(geom, q, v)[1:5]
+    dt_dq, p = K.kinetic_terms(geom, q, v)
+    return p[3:7], K.gravity_torques(geom, q)[1:5] - dt_dq[1:5]
 
 
 def _init(plant: Plant, params: Params, s: Sensors, load: jax.Array | None = None) -> ControllerState:
@@ -191,20 +196,20 @@ def _step(plant: Plant, design: Design, params: Params, state: ControllerState, 
     """One control period of Fig. 9: observers, arm, base, DOB torques."""
     geom = plant.geometry
     q, qd, wheel = _rates(s)
-    jn = nominal_inertia(geom, q)
+    c = K.chain(geom, q)  # evaluated once: every kinematic quantity of the step comes from it
+    jn = nominal_inertia(geom, c)
     rates = jnp.concatenate([wheel, qd[1:5]])
 
     # reaction torque observer -> human force at the control point
     v = _generalised_rates(geom, s)
-    rob, tau_reac = observers.rtob_update(
-        state.rob, state.tau[2:], _arm_momentum(geom, q, v), _arm_model_torque(geom, q, v), params.g_rob, plant.dt
-    )
-    wrench = observers.wrench_from_torques(wrench_jacobian(geom, q), tau_reac)
+    momentum, model_torque = _rtob_model(geom, c, v)
+    rob, tau_reac = observers.rtob_update(state.rob, state.tau[2:], momentum, model_torque, params.g_rob, plant.dt)
+    wrench = observers.wrench_from_torques(wrench_jacobian(geom, c), tau_reac)
     f_hat = wrench[:3] - state.wrench0[:3]  # the human's force: the load less the object's weight
     load = observers.lowpass(state.load, wrench, params.load_bandwidth, plant.dt)
 
-    arm_ref = arm.reference(geom, params, q, qd, f_hat, state.x_rest)
-    base_ref = base.reference(geom, params, q, qd, wheel, s.phi_dot, load, f_hat, arm_ref.qdd_ref,
+    arm_ref = arm.reference(geom, params, c, qd, f_hat, state.x_rest)
+    base_ref = base.reference(geom, params, c, qd, wheel, s.phi_dot, load, f_hat, arm_ref.qdd_ref,
                               design.manipulability)
 
     # disturbance observer -> torques

@@ -10,6 +10,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from twmm_jax import kinematics as K
+
 
 def lowpass(y: jax.Array, u: jax.Array, gain: jax.Array, dt: float) -> jax.Array:
     """One exact ZOH step of y' = gain (u - y)."""
@@ -70,4 +72,4 @@ def wrench_from_torques(jac: jax.Array, tau_reac: jax.Array) -> jax.Array:
     the control point as a force and a moment about the arm's pitch axis; four joint torques
     determine exactly these four numbers. tau_reac = -J^T w holds the load.
     """
-    return -jnp.linalg.solve(jac.T, tau_reac)
+    return -K.solve_small(jac.T, tau_reac)
