@@ -4,6 +4,8 @@ Each row names the device, batch, horizon, precision, mode and the command. Mode
 - forward: the closed loop (controller and human in the loop) in MJX, metrics only, vmapped over a batch;
 - c-closed-loop: the same closed loop around MuJoCo's C engine (engine="c": the controller vmapped
   in JAX, one callback per time step stepping the whole batch; `--c-threads` the stepper's threads);
+- c-host-loop: the same closed loop driven from the host (twmm_jax.c_loop, what the CPU tuners and
+  tune.evaluate run: one jitted, vmapped call a step between the C stepper's calls);
 - c-stepper: that callback alone (the physics and its per-item packing, no controller);
 - controller: the controller's step alone (controller.step jitted and vmapped over the batch, in a
   scan of one call a step, the sensed pose moving a little each step so that nothing is hoisted);
@@ -25,6 +27,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.throughput")
     ap.add_argument("--batches", default="1,256,1024,4096", help="comma-separated batch sizes (MJX closed loop)")
     ap.add_argument("--c-batches", default="", help="batch sizes for the C-engine closed loop ('' for none)")
+    ap.add_argument("--c-loop-batches", default="", help="batch sizes for the C-engine closed loop driven from the host (c_loop)")
     ap.add_argument("--stepper-batches", default="", help="batch sizes for the C engine's stepper alone (physics, no controller)")
     ap.add_argument("--controller-batches", default="", help="batch sizes for the controller's step alone")
     ap.add_argument("--c-threads", default="1", help="comma-separated thread counts of the C engine's stepper")
@@ -95,6 +98,10 @@ def main(argv=None) -> int:
                              peak_bytes=peak_memory() if engine == "mjx" else None, command=command))
             print(json.dumps(rows[-1]), flush=True)
 
+    for b in [int(x) for x in args.c_loop_batches.split(",") if x]:
+        rows.append(_c_loop_row(robot, sc, n, b, args.precision, command))
+        print(json.dumps(rows[-1]), flush=True)
+
     for b in [int(x) for x in args.stepper_batches.split(",") if x]:
         for k in [int(x) for x in args.c_threads.split(",") if x]:
             rows.append(_stepper_row(robot, b, k, min(n, 500), command))
@@ -105,8 +112,8 @@ def main(argv=None) -> int:
         print(json.dumps(rows[-1]), flush=True)
 
     open_batches = [int(x) for x in args.open_loop_batches.split(",") if x]
-    if open_batches:
-        native = open_batches if args.native_batches is None else [int(x) for x in args.native_batches.split(",") if x]
+    native = open_batches if args.native_batches is None else [int(x) for x in args.native_batches.split(",") if x]
+    if open_batches or native:
         rows += _open_loop(robot, sc, n, open_batches, native, device_name, args.precision, command, peak_memory)
 
     names = tuple(f for f in P.FIELDS if f != "q0_weight")
@@ -157,12 +164,13 @@ def format_table(rows) -> str:
         return "-" if v is None else format(v, fmt)
 
     lines = [f"{'device':<26}{'mode':>14}{'batch':>7}{'steps':>7}{'prec':>9}{'compile s':>11}{'run s':>9}"
-             f"{'steps/s':>12}{'peak GiB':>10}{'rows/s | it/s':>15}"]
+             f"{'steps/s':>12}{'us/step':>9}{'peak GiB':>10}{'rows/s | it/s':>15}"]
     for r in rows:
         peak = r["peak_bytes"] / 2**30 if r.get("peak_bytes") else None
         rate = r.get("rows_per_s") or r.get("iterations_per_s")
         lines.append(f"{r['device']:<26}{r['mode']:>14}{r['batch']:>7}{f(r['horizon_steps'], 'd'):>7}{r['precision']:>9}"
                      f"{f(r['compile_s'], '.1f'):>11}{f(r['run_s'], '.3f'):>9}{f(r['steps_per_s'], '.3g'):>12}"
+                     f"{f(1e6 / r['steps_per_s'] if r.get('steps_per_s') else None, '.2f'):>9}"
                      f"{f(peak, '.2f'):>10}{f(rate, '.3g'):>15}")
     return "\n".join(lines)
 
@@ -194,6 +202,31 @@ def _stepper_row(robot, batch, threads, steps, command):
     return dict(device=f"cpu: {os.cpu_count()} cores, {threads} stepper thread{'s' if threads > 1 else ''}", batch=batch,
                 horizon_steps=steps, precision="float64", mode="c-stepper", compile_s=0.0, run_s=round(run, 3),
                 steps_per_s=batch * steps / run, peak_bytes=None, command=command)
+
+
+def _c_loop_row(robot, sc, n, batch, precision, command):
+    """The host-driven C-engine closed loop (c_loop.make_batch_rollout, its default parts) on `batch`
+    sets of the working gains varied by 10 %, the scenario repeated: a first call (compiling), then
+    the timed one."""
+    import os
+
+    import jax
+    import jax.numpy as jnp
+
+    from twmm_jax import c_loop
+
+    run = c_loop.make_batch_rollout(robot, n)
+    params = varied_params(batch)
+    scenarios = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), sc)
+    t0 = time.perf_counter()
+    run(params, scenarios)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run(params, scenarios)
+    elapsed = time.perf_counter() - t0
+    return dict(device=f"cpu: {os.cpu_count()} cores, 1 stepper thread", batch=batch, horizon_steps=n, precision=precision,
+                mode="c-host-loop", compile_s=round(first - elapsed, 2), run_s=round(elapsed, 3),
+                steps_per_s=batch * n / elapsed, peak_bytes=None, command=command)
 
 
 def _controller_row(robot, batch, steps, precision, command):

@@ -1,7 +1,7 @@
 """The controller's step (elementwise arithmetic on each robot's scalars, kinematics.py) against the
 closed loop's traces as the controller gave them before it was written so (tests/data/reference_traces.npz,
 made by tests/data/reference_traces.py): the paper's whole scenario with the working gains and a
-turning drawn partner with the CPU default's tuned gains, on MuJoCo's C engine, float64."""
+turning drawn partner with a CPU default run's tuned gains, on MuJoCo's C engine, float64."""
 import importlib.util
 import pathlib
 

@@ -3,7 +3,7 @@ tests/test_controller_traces.py compares the controller against (reference_trace
 
 Two rollouts on MuJoCo's C engine (twmm_jax.c_loop), float64, each over its own length:
 - the working paper gains on the paper's whole scenario (50.33 s; the reconfiguration after the stop);
-- the CPU default's tuned gains (docs/tune_cpu_8gen, the yaw following on) on a drawn partner of
+- a CPU default run's tuned gains (reference_tuned_gains.json, the yaw following on) on a drawn partner of
   the CPU default's training set that turns (scenarios.build with its SetSpec; the first turning one).
 Every field of the trace is kept at one row per 0.1 s. Made once with the controller as it was
 before its step was rewritten in scalar form (the provenance is in the file's `made_at` entry);
@@ -18,7 +18,7 @@ import sys
 
 HERE = pathlib.Path(__file__).parent
 OUT = HERE / "reference_traces.npz"
-TUNED = HERE.parent.parent / "docs" / "tune_cpu_8gen" / "best_params.json"
+TUNED = HERE / "reference_tuned_gains.json"  # a CPU default run's tuned gains (the yaw following on)
 KEEP_EVERY = 10  # trace rows (10 ms each) per stored row
 PARTNER_SPEC = dict(names=("paper",), n_random=6, seed=0, mass_range=(0.5, 2.5), trajectories="random")
 
@@ -34,7 +34,7 @@ def items():
     from twmm_jax.control import params as P
 
     robot = rb.load()
-    tuned = P.PAPER._replace(**json.loads(TUNED.read_text())["tuned"])
+    tuned = P.PAPER._replace(**json.loads(TUNED.read_text()))
     drawn = S.build(S.SetSpec(**PARTNER_SPEC), float(robot.geometry.gravity))
     def turn(i):  # the change of heading of the drawn carry, rad
         v = np.asarray(drawn.scenarios.v_knots[i])
