@@ -40,8 +40,27 @@ def run(space: SP.Space, out: str | pathlib.Path, *, chunk_size: int = 1024, dev
     if chunk_size < 1:
         raise ValueError(f"--chunk-size must be positive, got {chunk_size}")
     man = manifest(space, precision, engine)
-    dataset.prepare(out, man, resume)
+    from twmm_jax import rundir
 
+    rundir.refuse_other_kind(out, "sweep")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"cannot write to {out}: {e.strerror or e}") from None
+    import jax
+
+    # a second process on this sweep is refused before it touches the directory (the processes of
+    # one multi-host sweep, which share it by design, each hold their own)
+    lock = rundir.LOCK if jax.process_count() == 1 else f"{rundir.LOCK}.p{jax.process_index()}"
+    with rundir.held(out, lock):
+        dataset.prepare(out, man, resume)
+        return _run(space, out, man, chunk_size=chunk_size, devices=devices, precision=precision, progress=progress,
+                    engine=engine)
+
+
+def _run(space: SP.Space, out: pathlib.Path, man: dict[str, Any], *, chunk_size: int, devices: int | None,
+         precision: str, progress: bool, engine: str) -> dict[str, Any]:
+    """run's work once DIR is ready and locked."""
     from twmm_jax import precision as prec
 
     prec.set_precision(precision)

@@ -26,6 +26,8 @@ from tune import checkpoint as CK
 from tune import config as C
 
 CONFIG = "config.toml"
+# the flags a --resume may carry: they change neither the search nor its result
+RESUME_FLAGS = ("resume", "devices", "no_evaluate", "no_progress", "stop_after")
 
 
 def _flag_type(default):
@@ -131,17 +133,54 @@ def sized_for_gpu(args) -> bool:
     return _device_is_gpu() if args.size is None else args.size == "gpu"
 
 
+def _changing_flags(args) -> list[str]:
+    """The flags given with --resume that could change the run (every flag but RESUME_FLAGS)."""
+    given = []
+    for dest, value in vars(args).items():
+        if dest in RESUME_FLAGS or value is None or value is False:
+            continue
+        section, _, key = dest.rpartition(".")
+        given.append("--" + (key.replace("_", "-") if section in ("", "tune") else f"{section}.{key}"))
+    return given
+
+
+def config_digest(out: pathlib.Path) -> str:
+    """The SHA-256 of DIR/config.toml as written: a resumed run must find the file it started with."""
+    import hashlib
+
+    return hashlib.sha256((out / CONFIG).read_bytes()).hexdigest()
+
+
 def run(args) -> int:
+    """The run of `args`, DIR locked for its life (rundir.held)."""
+    import contextlib
+
+    with contextlib.ExitStack() as stack:
+        return _run(args, stack)
+
+
+def _run(args, stack) -> int:
     from twmm_jax import devices as D
+    from twmm_jax import rundir
 
     D.initialize_distributed()
     if args.resume:
         out = pathlib.Path(args.resume)
+        changing = _changing_flags(args)
+        if changing:
+            raise ValueError(f"--resume continues a run as it was configured; {', '.join(changing)} would change it "
+                             f"(start a new run with --out for another configuration)")
+        rundir.refuse_other_kind(out, "tuning run")
         if not (out / CONFIG).exists():
             raise ValueError(f"{out} has no {CONFIG}: not a tuning run to resume")
+        stack.enter_context(rundir.held(out))
+        state = CK.load(out)
+        started = state.get("config_digest")  # None: a checkpoint older than the digest
+        if started is not None and started != config_digest(out):
+            raise ValueError(f"{out / CONFIG} was edited after the run started; --resume continues the run as it was "
+                             f"configured: restore the file, or start a new run with --out")
         with open(out / CONFIG, "rb") as f:
             cfg = C.saved(tomllib.load(f))
-        state = CK.load(out)
     else:
         if not args.out:
             raise ValueError("--out DIR is required (or --resume DIR)")
@@ -150,10 +189,15 @@ def run(args) -> int:
         if cfg["tune"]["engine"] == "auto":  # resolved once, and written: a resumed run keeps it
             cfg["tune"]["engine"] = "mjx" if gpu else "c"
         out = pathlib.Path(args.out)
+        rundir.refuse_other_kind(out, "tuning run")
         if (out / CK.CHECKPOINT).exists():
             raise ValueError(f"{out} already holds a tuning run; continue it with --resume {out} or choose another --out")
         try:
             out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ValueError(f"cannot write to {out}: {e.strerror or e}") from None
+        stack.enter_context(rundir.held(out))
+        try:
             _write_config(out, cfg)
         except OSError as e:
             raise ValueError(f"cannot write to {out}: {e.strerror or e}") from None
@@ -195,7 +239,8 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
           f"{total} iterations, on {D.describe(devs)} ({jax.default_backend()}, {t['precision']}, {engine})", file=sys.stderr)
     if state is None:
         rng = np.random.default_rng(t["seed"])
-        state = {"iteration": 0, "method": method, "search": opt.init(rng), "history": [], "elapsed": 0.0}
+        state = {"iteration": 0, "method": method, "search": opt.init(rng), "history": [], "elapsed": 0.0,
+                 "config_digest": config_digest(out)}
         CK.save(out, state)
     elif state["iteration"] >= total:
         print(f"{out}: all {total} iterations are done", file=sys.stderr)
