@@ -223,3 +223,27 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(gradient_run, tmp_path
     cols = ["loss", "wheel_kp", "imp_k", "v_a", "alpha", "grad_norm", "force_rms"]
     np.testing.assert_allclose(h[cols].to_numpy(), ref[cols].to_numpy(), rtol=1e-9, atol=1e-12)
     assert json.loads((out / RE.BEST).read_text())["tuned"] == pytest.approx(RE.load_best(ref_out)["tuned"])
+
+
+@pytest.mark.slow
+def test_cmaes_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path):
+    """CMA-ES on the C engine (the CPU default's method and engine) killed mid-run, then resumed:
+    each iteration once, every candidate and loss as the uninterrupted run's (its search state, the
+    sampler's included, comes back from the checkpoint)."""
+    args = [*COMMON, "--method", "cmaes", "--popsize", "4", "--iterations", str(ITERATIONS), "--no-evaluate"]
+    ref_out, out = tmp_path / "whole", tmp_path / "killed"
+    r = _tune([*args, "--out", str(ref_out)])
+    assert r.returncode == 0, r.stderr
+    proc = subprocess.Popen([*TUNE, *args, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ)
+    _wait_for_iterations(out, 1, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    done = CK.load(out)["iteration"]
+    assert 1 <= done < ITERATIONS, "the kill must land mid-run"
+    again = _tune(["--resume", str(out), "--no-evaluate", "--no-progress"], timeout=900)
+    assert again.returncode == 0, again.stderr
+    h, ref = _history(out), _history(ref_out)
+    assert list(zip(h.iteration, h.start)) == list(zip(ref.iteration, ref.start))
+    cols = ["loss", *P.TUNABLE, "force_rms", "balance_rms"]
+    np.testing.assert_array_equal(h[cols].to_numpy(), ref[cols].to_numpy())
