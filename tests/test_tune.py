@@ -204,13 +204,11 @@ def _wait_for_iterations(out, n, proc, timeout=900):
         time.sleep(0.05)
 
 
-@pytest.mark.slow
-def test_sigkill_then_resume_equals_the_uninterrupted_run(gradient_run, tmp_path):
-    ref_out, _ = gradient_run
-    out = tmp_path / "killed"
-    proc = subprocess.Popen([*TUNE, *COMMON, "--method", "gradient", "--iterations", str(ITERATIONS), "--out", str(out),
-                             "--no-evaluate"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ)
+def _kill_mid_run_then_resume(args, out):
+    """A tuning run of `args` into `out`, SIGKILLed after its first checkpointed iteration (and
+    before its last), then resumed to its end."""
+    proc = subprocess.Popen([*TUNE, *args, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ)
     _wait_for_iterations(out, 1, proc)
     proc.send_signal(signal.SIGKILL)
     proc.communicate(timeout=60)
@@ -218,6 +216,13 @@ def test_sigkill_then_resume_equals_the_uninterrupted_run(gradient_run, tmp_path
     assert 1 <= done < ITERATIONS, "the kill must land mid-run"
     again = _tune(["--resume", str(out), "--no-evaluate", "--no-progress"], timeout=900)
     assert again.returncode == 0, again.stderr
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_equals_the_uninterrupted_run(gradient_run, tmp_path):
+    ref_out, _ = gradient_run
+    out = tmp_path / "killed"
+    _kill_mid_run_then_resume([*COMMON, "--method", "gradient", "--iterations", str(ITERATIONS), "--no-evaluate"], out)
     h, ref = _history(out), _history(ref_out)
     assert list(zip(h.iteration, h.start)) == list(zip(ref.iteration, ref.start))  # each iteration exactly once
     cols = ["loss", "wheel_kp", "imp_k", "v_a", "alpha", "grad_norm", "force_rms"]
@@ -234,15 +239,7 @@ def test_cmaes_sigkill_then_resume_equals_the_uninterrupted_run(tmp_path):
     ref_out, out = tmp_path / "whole", tmp_path / "killed"
     r = _tune([*args, "--out", str(ref_out)])
     assert r.returncode == 0, r.stderr
-    proc = subprocess.Popen([*TUNE, *args, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=os.environ)
-    _wait_for_iterations(out, 1, proc)
-    proc.send_signal(signal.SIGKILL)
-    proc.communicate(timeout=60)
-    done = CK.load(out)["iteration"]
-    assert 1 <= done < ITERATIONS, "the kill must land mid-run"
-    again = _tune(["--resume", str(out), "--no-evaluate", "--no-progress"], timeout=900)
-    assert again.returncode == 0, again.stderr
+    _kill_mid_run_then_resume(args, out)
     h, ref = _history(out), _history(ref_out)
     assert list(zip(h.iteration, h.start)) == list(zip(ref.iteration, ref.start))
     cols = ["loss", *P.TUNABLE, "force_rms", "balance_rms"]
