@@ -30,7 +30,8 @@ def main(argv=None) -> int:
     ap.add_argument("--c-loop-batches", default="", help="batch sizes for the C-engine closed loop driven from the host (c_loop)")
     ap.add_argument("--stepper-batches", default="", help="batch sizes for the C engine's stepper alone (physics, no controller)")
     ap.add_argument("--controller-batches", default="", help="batch sizes for the controller's step alone")
-    ap.add_argument("--c-threads", default="1", help="comma-separated thread counts of the C engine's stepper")
+    ap.add_argument("--c-threads", default="", help="comma-separated thread counts of the C engine's stepper (default: every CPU)")
+    ap.add_argument("--c-loop-groups", default="", help="comma-separated part counts of the host loop's batch (default: c_loop's)")
     ap.add_argument("--grad-batches", default="256", help="batch sizes for the gradient rows ('' for none)")
     ap.add_argument("--grad-modes", default="reverse", help="comma-separated gradient modes: reverse, forward")
     ap.add_argument("--horizon", type=float, default=None, help="seconds simulated (default: the whole scenario)")
@@ -78,14 +79,13 @@ def main(argv=None) -> int:
         jax.block_until_ready(fn(*a))
         return first, time.perf_counter() - t0
 
-    import os
-
     from twmm_jax import engine as E
 
-    c_threads = [int(x) for x in args.c_threads.split(",") if x] if args.c_batches else []
+    threads = [int(x) for x in args.c_threads.split(",") if x] or [E.default_threads()]
+    groups = [int(x) for x in args.c_loop_groups.split(",") if x] or [None]
+    c_threads = threads if args.c_batches else []
     engines = [("mjx", "forward", args.batches, device_name)] + [
-        (E.make(robot, "c", threads=k), "c-closed-loop", args.c_batches,
-         f"cpu: {os.cpu_count()} cores, {k} stepper thread{'s' if k > 1 else ''}") for k in c_threads]
+        (E.make(robot, "c", threads=k), "c-closed-loop", args.c_batches, _cpu(k)) for k in c_threads]
     for engine, mode, batches, where in engines:
         batch_sizes = [int(x) for x in batches.split(",") if x]
         if not batch_sizes:
@@ -99,11 +99,13 @@ def main(argv=None) -> int:
             print(json.dumps(rows[-1]), flush=True)
 
     for b in [int(x) for x in args.c_loop_batches.split(",") if x]:
-        rows.append(_c_loop_row(robot, sc, n, b, args.precision, command))
-        print(json.dumps(rows[-1]), flush=True)
+        for k in threads:
+            for g in groups:
+                rows.append(_c_loop_row(robot, sc, n, b, k, g, args.precision, command))
+                print(json.dumps(rows[-1]), flush=True)
 
     for b in [int(x) for x in args.stepper_batches.split(",") if x]:
-        for k in [int(x) for x in args.c_threads.split(",") if x]:
+        for k in threads:
             rows.append(_stepper_row(robot, b, k, min(n, 500), command))
             print(json.dumps(rows[-1]), flush=True)
 
@@ -175,11 +177,16 @@ def format_table(rows) -> str:
     return "\n".join(lines)
 
 
+def _cpu(threads: int, groups: int | None = None) -> str:
+    import os
+
+    where = f"cpu: {os.cpu_count()} cores, {threads} stepper thread{'s' if threads > 1 else ''}"
+    return where if groups is None else f"{where}, {groups} part{'s' if groups > 1 else ''}"
+
+
 def _stepper_row(robot, batch, threads, steps, command):
     """The C engine's callback alone: `steps` calls on `batch` packed rows of the robot at rest
     (the physics and the per-item packing the closed loop pays, without the controller)."""
-    import os
-
     import mujoco
     import numpy as np
 
@@ -199,23 +206,21 @@ def _stepper_row(robot, batch, threads, steps, command):
     for _ in range(steps):
         stepper(packed)
     run = time.perf_counter() - t0
-    return dict(device=f"cpu: {os.cpu_count()} cores, {threads} stepper thread{'s' if threads > 1 else ''}", batch=batch,
-                horizon_steps=steps, precision="float64", mode="c-stepper", compile_s=0.0, run_s=round(run, 3),
+    return dict(device=_cpu(threads), batch=batch, horizon_steps=steps, precision="float64", mode="c-stepper",
+                compile_s=0.0, run_s=round(run, 3),
                 steps_per_s=batch * steps / run, peak_bytes=None, command=command)
 
 
-def _c_loop_row(robot, sc, n, batch, precision, command):
-    """The host-driven C-engine closed loop (c_loop.make_batch_rollout, its default parts) on `batch`
-    sets of the working gains varied by 10 %, the scenario repeated: a first call (compiling), then
-    the timed one."""
-    import os
-
+def _c_loop_row(robot, sc, n, batch, threads, groups, precision, command):
+    """The host-driven C-engine closed loop (c_loop.make_batch_rollout with these stepper threads and
+    parts, None: its default) on `batch` sets of the working gains varied by 10 %, the scenario
+    repeated: a first call (compiling), then the timed one."""
     import jax
     import jax.numpy as jnp
 
     from twmm_jax import c_loop
 
-    run = c_loop.make_batch_rollout(robot, n)
+    run = c_loop.make_batch_rollout(robot, n, threads=threads, groups=groups)
     params = varied_params(batch)
     scenarios = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), sc)
     t0 = time.perf_counter()
@@ -224,8 +229,8 @@ def _c_loop_row(robot, sc, n, batch, precision, command):
     t0 = time.perf_counter()
     run(params, scenarios)
     elapsed = time.perf_counter() - t0
-    return dict(device=f"cpu: {os.cpu_count()} cores, 1 stepper thread", batch=batch, horizon_steps=n, precision=precision,
-                mode="c-host-loop", compile_s=round(first - elapsed, 2), run_s=round(elapsed, 3),
+    return dict(device=_cpu(threads, groups), batch=batch, horizon_steps=n, precision=precision, mode="c-host-loop",
+                compile_s=round(first - elapsed, 2), run_s=round(elapsed, 3),
                 steps_per_s=batch * n / elapsed, peak_bytes=None, command=command)
 
 

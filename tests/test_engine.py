@@ -88,3 +88,37 @@ def test_two_rollouts_at_once_each_step_their_own_data(c_rollout, scenario):
     for a, b in zip(alone, both):
         for name in sim.Trace._fields:
             np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)
+
+
+def test_the_batch_stepper_equals_one_mj_step_per_item(robot):
+    """engine.c_stepper (mujoco.batch.Batch on two threads) against a loop of mujoco.mj_step on one
+    MjData, item by item over 20 steps: each item its own hand mass, controls and wrench, one item
+    inactive (left as it is), bit for bit."""
+    stepper = E.c_stepper(robot, threads=2)
+    m, hand = robot.mj_model, robot.idx.hand_body
+    d = mujoco.MjData(m)
+    d.qpos[:] = sim.rest_qpos(robot)
+    mujoco.mj_forward(m, d)
+    n, rng = 5, np.random.default_rng(0)
+    state = np.tile(np.concatenate([[d.time], d.qpos, d.qvel, d.qacc_warmstart]), (n, 1))
+    masses, active = 0.5 + rng.uniform(0, 2, n), np.array([1, 1, 0, 1, 1.0])
+    nget = state.shape[1]
+    loop, start = state.copy(), state.copy()
+    old_mass = float(m.body_mass[hand])
+    try:
+        for _ in range(20):
+            ctrl, wrench = rng.normal(0, 2, (n, m.nu)), rng.normal(0, 5, (n, 6))
+            out = stepper(np.concatenate([state, ctrl, wrench, masses[:, None], active[:, None]], axis=1))
+            for i in np.flatnonzero(active):
+                m.body_mass[hand] = masses[i]
+                mujoco.mj_setState(m, d, np.concatenate([loop[i], ctrl[i]]), E._SET)
+                d.xfrc_applied[hand] = wrench[i]
+                mujoco.mj_step(m, d)
+                mujoco.mj_getState(m, d, loop[i], E._GET)
+                np.testing.assert_array_equal(out[i, nget:nget + d.site_xpos.size], d.site_xpos.ravel())
+            state = out[:, :nget]
+            np.testing.assert_array_equal(state, loop)
+    finally:
+        m.body_mass[hand] = old_mass
+    assert not np.allclose(state[0], state[1])  # the items moved apart
+    np.testing.assert_array_equal(state[2], start[2])  # the inactive item is left as it was

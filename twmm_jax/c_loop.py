@@ -8,13 +8,14 @@ The same closed loop as `sim.make_rollout(robot, n_steps, engine="c")` (the same
 parts: the same trace, tests/test_c_loop.py), driven differently: there the physics is a
 `jax.pure_callback` inside XLA's loop; here each step is one jitted, vmapped call (the guards and
 trace row of the last physics step, then sensing, the controller and the human for the next) and
-one call of the C stepper, from Python. On this project's 2-core CPU the callback inside XLA's loop
-costs two to three times what the stepper costs alone, and this loop steps a batch of 36 to 72
-1.4 to 1.7 times as fast (benchmarks/NOTES.md, 9). With `groups=2` the batch is stepped in two halves:
-one half's jitted call runs on XLA's thread (JAX dispatches it asynchronously) while the other
-half's physics steps on this one. `run.many` steps several batches (of different lengths) in one
-loop, each in its own parts: a small batch's calls, whose time is mostly fixed costs, overlap a
-large one's physics instead of running alone after it.
+one call of the C stepper (`mujoco.batch.Batch` on every CPU thread), from Python. On this
+project's 2-core CPU the callback inside XLA's loop costs two to three times what the stepper costs
+alone (benchmarks/NOTES.md, 9). With `groups=2` the batch is stepped in two halves: one half's
+jitted call runs on XLA's thread (JAX dispatches it asynchronously) while the other half's physics
+steps on this one; it paid with a one-threaded stepper and does not with a stepper on both cores
+(benchmarks/NOTES.md, 13), so it is the default only for `threads=1`. `run.many` steps several
+batches (of different lengths) in one loop, each in its own parts: a small batch's calls, whose
+time is mostly fixed costs, overlap a large one's physics instead of running alone after it.
 
 Forward only and not traceable (a Python loop of n_steps): the black-box tuners, tune.evaluate,
 tune.compare and tune.sensitivity call it where they would jit a vmapped `sim.make_rollout(engine="c")`
@@ -35,22 +36,22 @@ from twmm_jax import robot as rb
 from twmm_jax.control import controller as ctl
 
 
-OVERLAP_FROM = 32  # items from which a batch is stepped in two overlapping halves by default
+OVERLAP_FROM = 32  # items from which a batch is stepped in two overlapping halves by a one-threaded stepper
 
 
 def make_batch_rollout(
     robot: rb.Robot, n_steps: int, decimation: int = sim.DECIMATION, *, controller: ctl.Controller | None = None,
-    fall_pitch: float = sim.FALL_PITCH, hold_roll: bool = True, groups: int | None = None, threads: int = 1,
+    fall_pitch: float = sim.FALL_PITCH, hold_roll: bool = True, groups: int | None = None, threads: int | None = None,
 ) -> Callable[..., sim.Trace]:
     """run(params, scenarios) -> Trace of a batch of C-engine rollouts from rest (see the module docstring).
 
     Args:
       robot, n_steps, decimation, controller, fall_pitch, hold_roll: as for sim.make_rollout.
       groups: the batch is stepped in this many parts, each part's controller call overlapping
-        the next part's physics (1: the whole batch at once); None: 2 from OVERLAP_FROM items, else
-        1 (on the 2-core CPU two halves stepped a batch of 72 1.6x and of 36 1.2x faster than one
-        whole, and a batch of 6 1.3x slower: benchmarks/NOTES.md, 9).
-      threads: the C stepper's pool (engine.make's `threads`).
+        the next part's physics (1: the whole batch at once); None: 1, or with a one-threaded
+        stepper 2 from OVERLAP_FROM items (there two halves stepped a batch of 72 1.6x and of 36
+        1.2x faster than one whole on the 2-core CPU: benchmarks/NOTES.md, 9 and 13).
+      threads: the C stepper's threads (engine.make's `threads`; default: every CPU).
     Returns a function of a Params and a Scenario, each with a leading batch axis N on every leaf,
     giving a Trace of numpy arrays with leading axes (N, n_steps // decimation); run(..., n_steps=M)
     steps M instead, with the same compiled parts (they do not depend on the horizon).
@@ -116,7 +117,7 @@ def make_batch_rollout(
         if len(sizes) != 1 or None in sizes:
             raise ValueError(f"params and scenarios must share one leading batch axis; got leading sizes {sorted(map(str, sizes))}")
         n = sizes.pop()
-        g = min(groups or (2 if n >= OVERLAP_FROM else 1), n)
+        g = min(groups or (2 if n >= OVERLAP_FROM and stepper.threads == 1 else 1), n)
         size = -(-n // g)
         item = lambda tree, i: jax.tree.map(lambda x: jnp.asarray(x)[i], tree)  # noqa: E731
         start_b, advance_b, unravel_rows, out_like = functions(item(params, 0), item(scenarios, 0))

@@ -14,27 +14,27 @@ Both are the same three pure functions, so `sim.make_rollout` runs one scan body
   step reads (time, qpos, qvel, the solver's warm start) and what the controller and the human
   model read after it (site_xpos, cvel, subtree_com, exactly the fields of mjx.Data that
   `robot.sense` and `robot.truth` use). Under vmap the callback gets the whole batch in one call
-  and steps it on one thread by default (`threads=N`: a pool of N, each with its own MjModel and
-  MjData; the per-item Python holds the GIL, so on the 2-core CPU two threads step a batch 1.6x
-  slower than one: benchmarks/NOTES.md). Forward only (a gradient through it is an error), the
-  fast engine on a CPU: a physics step costs ~10 us in C against ~1.3 ms for MJX on this
-  project's 2-core CPU.
+  and steps it with `mujoco.batch.Batch` on all CPU threads by default (`threads=N`: N; the
+  batch is stepped in C with the GIL released, bit for bit what one mj_step per item gives).
+  Forward only (a gradient through it is an error), the fast engine on a CPU: a physics step
+  costs ~10 us in C against ~1.3 ms for MJX on this project's 2-core CPU.
 
 The C engine's state lives in JAX arrays of the current precision: under float32 it is rounded to
 float32 between steps, as MJX's own float32 state is.
 """
 from __future__ import annotations
 
-import copy
+import math
+import os
 import queue
 import threading
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import batch as mujoco_batch
 from mujoco import mjx
 
 from twmm_jax import human
@@ -69,13 +69,21 @@ class CState(NamedTuple):
 
 
 def make(robot: rb.Robot, name: str = "mjx", *, threads: int | None = None) -> Engine:
-    """The engine called `name` ('mjx' or 'c') for a loaded robot; threads: the C engine's pool size
-    (default 1: see the module docstring)."""
+    """The engine called `name` ('mjx' or 'c') for a loaded robot; threads: the C engine's threads
+    (default: every CPU, default_threads())."""
     if name == "mjx":
         return _mjx_engine(robot)
     if name == "c":
         return _c_engine(robot, threads)
     raise ValueError(f"unknown engine {name!r}; known: {', '.join(ENGINES)}")
+
+
+def default_threads() -> int:
+    """The C engine's default thread count: every CPU this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def default_name() -> str:
@@ -105,20 +113,24 @@ def _mjx_engine(robot: rb.Robot) -> Engine:
 
 
 class _Stepper:
-    """Steps a batch of C-engine states on a pool of (MjModel, MjData) pairs, one per worker thread.
+    """Steps a batch of C-engine states with `mujoco.batch.Batch`: MuJoCo's own batch of simulations,
+    stepped in C on a pool of `threads` threads (the GIL released for the whole batch).
 
-    Re-entrant: each slice of a batch takes a free (MjModel, MjData) pair and gives it back, so
-    two executions of a rollout (two threads, or XLA running two at once) never share one; a pair
-    is added when every one is in use (sharing one crashed the process).
+    Each call loads the packed rows into the Batch's state rows (mjSTATE_INTEGRATION: [time, qpos,
+    qvel, warm start, ctrl, ...] and the hand's applied wrench), the hand masses into its
+    per-simulation body_mass, steps the items that are active and sane, and copies the state and
+    the forward pass's site_xpos, cvel and subtree_com back out: the same numbers, bit for bit, as
+    one mj_step per item on one MjData (tests/test_engine.py). Re-entrant: each call takes a free
+    Batch of its size and gives it back, so two executions of a rollout (two threads, or XLA
+    running two at once) never share one; a Batch is added when every one is in use.
     """
 
     def __init__(self, robot: rb.Robot, threads: int):
+        self.model = robot.mj_model
         self.hand = robot.idx.hand_body
-        self.dt = float(robot.mj_model.opt.timestep)
+        self.dt = float(self.model.opt.timestep)
         self.threads = max(1, threads)
-        self.models = [copy.deepcopy(robot.mj_model) for _ in range(self.threads)]
-        self.datas = [mujoco.MjData(m) for m in self.models]
-        m = self.models[0]
+        m = self.model
         w_in, w_out = self.sizes()
         nset, nget = sum(w_in[:5]), sum(w_out[:4])
         if m.na or mujoco.mj_stateSize(m, _SET) != nset or mujoco.mj_stateSize(m, _GET) != nget:
@@ -127,75 +139,25 @@ class _Stepper:
         cut = np.cumsum((0,) + w_out)
         self.width_in, self.width_out = sum(w_in), sum(w_out)
         self._layout = (nset, nget, (nset, nset + 6), tuple(zip(cut[4:7], cut[5:8])))
-        self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
-        self._free = queue.SimpleQueue()
-        for k in range(self.threads):
-            self._free.put(k)
+        self._free: dict[int, queue.SimpleQueue] = {}
 
-    def _acquire(self) -> int:
-        """The index of a free (MjModel, MjData) pair, made if none is free."""
-        try:
-            return self._free.get_nowait()
-        except queue.Empty:
-            with self._lock:
-                m = copy.deepcopy(self.models[0])
-                self.models.append(m)
-                self.datas.append(mujoco.MjData(m))
-                return len(self.models) - 1
-
-    def pool(self) -> ThreadPoolExecutor:
+    def _acquire(self, n: int) -> _Batch:
+        """A free Batch of n simulations, made if none is free."""
         with self._lock:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="twmm-c-engine")
-            return self._pool
-
-    def _run(self, lo: int, hi: int, flat: np.ndarray, result: np.ndarray, active: np.ndarray,
-             sane: np.ndarray) -> None:
-        """Step items lo..hi of the packed rows on a free MjModel and MjData.
-
-        The packed input starts with [time, qpos, qvel, warm start, ctrl], which is mj_setState's
-        layout for _SET, and the output with [time, qpos, qvel, warm start], mj_getState's for _GET:
-        one call each way instead of a numpy copy per field (the per-item Python is what the
-        callback's time goes on; the step itself releases the GIL).
-        """
-        k = self._acquire()
+            free = self._free.setdefault(n, queue.SimpleQueue())
         try:
-            self._step_rows(self.models[k], self.datas[k], lo, hi, flat, result, active, sane)
-        finally:
-            self._free.put(k)
+            return free.get_nowait()
+        except queue.Empty:
+            return _Batch(self.model, n, min(self.threads, n), self.hand)
 
-    def _step_rows(self, m: mujoco.MjModel, d: mujoco.MjData, lo: int, hi: int, flat: np.ndarray,
-                   result: np.ndarray, active: np.ndarray, sane: np.ndarray) -> None:
-        nset, nget, (force, mass), (site, cvel, com) = self._layout
-        hand = self.hand
-        body_mass, d_xfrc = m.body_mass, d.xfrc_applied
-        d_site, d_cvel, d_com = d.site_xpos.reshape(-1), d.cvel.reshape(-1), d.subtree_com.reshape(-1)
-        step = self.dt
-        set_state, get_state, mj_step = mujoco.mj_setState, mujoco.mj_getState, mujoco.mj_step
-        for i in range(lo, hi):
-            row, out = flat[i], result[i]
-            if not active[i] or not sane[i]:
-                out[:nget] = row[:nget]
-                out[nget:] = np.nan
-                if not sane[i]:
-                    out[1:1 + m.nq] = np.nan
-                continue
-            body_mass[hand] = row[mass]
-            set_state(m, d, row[:nset], _SET)
-            d_xfrc[hand] = row[force:force + 6]
-            mj_step(m, d)
-            get_state(m, d, out[:nget], _GET)
-            out[site[0]:site[1]] = d_site
-            out[cvel[0]:cvel[1]] = d_cvel
-            out[com[0]:com[1]] = d_com
-            if abs(out[0] - row[0] - step) > 0.5 * step:  # a bad acceleration reset the data (and its time)
-                out[1:nget - m.nv] = np.nan
+    def _release(self, b: _Batch) -> None:
+        self._free[b.n].put(b)
 
     def sizes(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """Widths of the packed input [time, qpos, qvel, warm start, ctrl, hand wrench, hand mass, active]
         and output [time, qpos, qvel, warm start, site_xpos, cvel, subtree_com] rows."""
-        m = self.models[0]
+        m = self.model
         return (1, m.nq, m.nv, m.nv, m.nu, 6, 1, 1), (1, m.nq, m.nv, m.nv, 3 * m.nsite, 6 * m.nbody, 3 * m.nbody)
 
     def __call__(self, packed: np.ndarray) -> np.ndarray:
@@ -205,29 +167,66 @@ class _Stepper:
         """
         packed = np.asarray(packed)
         lead = packed.shape[:-1]
-        n = int(np.prod(lead, dtype=int))
+        n = math.prod(lead)
         flat = np.ascontiguousarray(packed.reshape(n, -1), dtype=np.float64)
-        active = flat[:, -1] > 0.5
+        nset, nget, (force, mass), (site, cvel, com) = self._layout
+        go = flat[:, -1] > 0.5  # active
         # a non-finite or huge input would make MuJoCo print a warning and reset the data: such an
-        # item comes back non-finite without a step; an inactive one comes back as it went in
-        sane = np.all(np.isfinite(flat[:, :-1]) & (np.abs(flat[:, :-1]) < 1e9), axis=1)
-        result = np.empty((n, sum(self.sizes()[1])))
-        workers = min(self.threads, n)
-        if workers <= 1:
-            self._run(0, n, flat, result, active, sane)
-        else:
-            bounds = np.linspace(0, n, workers + 1).astype(int)
-            jobs = [self.pool().submit(self._run, bounds[k], bounds[k + 1], flat, result, active, sane)
-                    for k in range(workers)]
-            for j in jobs:
-                j.result()
+        # item comes back non-finite without a step (|x| < 1e9 is False for NaN and inf too); an
+        # inactive one comes back as it went in
+        sane = (np.abs(flat[:, :-1]) < 1e9).all(axis=1)
+        go &= sane
+        every = bool(go.all())
+        result = np.empty((n, self.width_out))
+        b = self._acquire(n)
+        try:
+            b.state[:, :nset] = flat[:, :nset]  # rows not stepped are not read
+            b.xfrc[:, self.hand] = flat[:, force:force + 6]
+            b.body_mass[:, self.hand] = flat[:, mass]
+            if every:
+                b.batch.step()
+            elif go.any():
+                b.batch.step(np.flatnonzero(go))
+            result[:, :nget] = b.state[:, :nget]
+            result[:, site[0]:site[1]] = b.site_xpos.reshape(n, -1)
+            result[:, cvel[0]:cvel[1]] = b.cvel.reshape(n, -1)
+            result[:, com[0]:com[1]] = b.subtree_com.reshape(n, -1)
+        finally:
+            self._release(b)
+        # a bad acceleration reset the simulation (and its time): its state comes back non-finite
+        reset = np.abs(result[:, 0] - flat[:, 0] - self.dt) > 0.5 * self.dt
+        if not every:
+            reset &= go
+            idle = ~go
+            result[idle, :nget] = flat[idle, :nget]
+            result[idle, nget:] = np.nan
+            result[~sane, 1:1 + self.model.nq] = np.nan
+        if reset.any():
+            result[reset, 1:nget - self.model.nv] = np.nan
         return result.reshape(lead + (-1,)).astype(packed.dtype)
 
 
-def c_stepper(robot: rb.Robot, threads: int = 1) -> _Stepper:
+class _Batch:
+    """A mujoco.batch.Batch of n simulations and the views of it the stepper writes and reads."""
+
+    def __init__(self, model: mujoco.MjModel, n: int, threads: int, hand: int):
+        self.n = n
+        self.batch = mujoco_batch.Batch(model, n, threads)
+        self.state = self.batch.state  # (n, nstate): mjSTATE_INTEGRATION rows, [time, qpos, qvel, warm start, ctrl, ...]
+        self.xfrc = self.batch.bind("xfrc_applied")
+        self.body_mass = self.batch.expand("body_mass")  # per simulation: each item's hand mass
+        self.site_xpos = self.batch.bind("site_xpos")
+        self.cvel = self.batch.bind("cvel")
+        self.subtree_com = self.batch.bind("subtree_com")
+        off, size = self.batch._component(_S.mjSTATE_CTRL)  # the rows' first components are _SET's
+        if off + size != mujoco.mj_stateSize(model, _SET) or self.batch._component(_S.mjSTATE_TIME)[0] != 0:
+            raise ValueError("mujoco.batch's state rows do not start with [time, qpos, qvel, warm start, ctrl]")
+
+
+def c_stepper(robot: rb.Robot, threads: int | None = None) -> _Stepper:
     """The C engine's batch stepper alone: packed rows (c_pack's) in, packed next states (c_unpack's)
-    out, in numpy, for a loop driven from the host (twmm_jax.c_loop)."""
-    return _Stepper(robot, threads)
+    out, in numpy, for a loop driven from the host (twmm_jax.c_loop); threads: default_threads()."""
+    return _Stepper(robot, threads or default_threads())
 
 
 def _c_state_arrays(d: mujoco.MjData) -> tuple:
@@ -251,7 +250,7 @@ def c_unpack(out: jax.Array, like: CState) -> CState:
 
 
 def _c_engine(robot: rb.Robot, threads: int | None) -> Engine:
-    stepper = _Stepper(robot, threads or 1)
+    stepper = _Stepper(robot, threads or default_threads())
 
     m0 = robot.mj_model
     shapes = ((), (m0.nq,), (m0.nv,), (m0.nv,), (m0.nsite, 3), (m0.nbody, 6), (m0.nbody, 3))
@@ -288,4 +287,4 @@ def _c_engine(robot: rb.Robot, threads: int | None) -> Engine:
     return Engine("c", rest, human.hand_mass, step, False)
 
 
-__all__ = ["CState", "ENGINES", "Engine", "c_pack", "c_stepper", "c_unpack", "default_name", "make"]
+__all__ = ["CState", "ENGINES", "Engine", "c_pack", "c_stepper", "c_unpack", "default_name", "default_threads", "make"]

@@ -4,14 +4,14 @@
     out = run(x, *shared)                                # numpy: fn's output over x's whole leading axis
     run.close()
 
-On a CPU a vmapped closed loop on the C engine keeps about one core busy (XLA:CPU runs the
-controller's step on one thread; the physics callback holds the GIL, so threads of one process
-gain little). `Streams` cuts the batch into `streams` equal parts: this process runs the first,
+On a CPU a vmapped closed loop on the C engine alternates XLA's controller step with the physics
+callback (which steps the batch on every CPU thread: twmm_jax/engine.py), so cores idle while the
+controller runs. `Streams` cuts the batch into `streams` equal parts: this process runs the first,
 `streams - 1` worker processes (spawned once, each building its own `fn` from the picklable
 `recipe` and `args`, with this process's JAX precision and compilation cache) run the rest, all
 at once. What it buys depends on the cores: on this project's 2-vCPU machine two processes ran
-the CPU default's generation 0 to 11 % faster than one (benchmarks/NOTES.md, 8), so the tuner
-uses it only when asked (`--streams N`). The parts are padded to one size (the last row
+the CPU default's generation 0 to 11 % faster than one with the earlier one-threaded stepper
+(benchmarks/NOTES.md, 8), so the tuner uses it only when asked (`--streams N`). The parts are padded to one size (the last row
 repeated, then dropped): one compilation per process. An item's result depends on its part only
 through the rounding a batch's size can change (a few ulp; the tuner's forward agreed to 1e-12:
 tests/test_streams.py). A worker that fails raises here with its traceback; one that dies raises
