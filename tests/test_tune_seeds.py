@@ -1,0 +1,77 @@
+"""tune/seeds.py: each seed's tuned gains judged against the working paper gains from its
+evaluation.csv (the checks computed here by hand), finished seeds kept, bad input refused."""
+import json
+
+import pandas as pd
+import pytest
+
+from tune import seeds as SD
+
+COLUMNS = ("group", "params", "scenarios", "force_rms", "force_peak", "balance_rms", "falls", "v_ratio")
+
+
+def _evaluation(path, tuned: dict, paper: dict) -> None:
+    """An evaluation.csv with tune.evaluate's columns: paper and tuned rows in each group."""
+    rows = []
+    for group in SD.GROUPS:
+        for name, values in (("paper", paper), ("tuned", tuned)):
+            rows.append({"group": group, "params": name, "scenarios": 3, **values[group]})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame(rows, columns=COLUMNS).to_csv(path, index=False)
+
+
+def _group(rms, peak=20.0, balance=0.01, falls=0, v=0.3):
+    return {"force_rms": rms, "force_peak": peak, "balance_rms": balance, "falls": falls, "v_ratio": v}
+
+
+PAPER = {g: _group(10.0) for g in SD.GROUPS}
+
+
+def test_checks_against_the_paper_gains(tmp_path):
+    good = {"paper": _group(4.0, v=0.4), "held_out": _group(5.0), "partners": _group(7.0)}  # -60, -50, -30 %
+    bad = {"paper": _group(4.0, v=0.6), "held_out": _group(5.1, peak=21.0), "partners": _group(6.0, falls=1)}
+    _evaluation(tmp_path / "seed0" / "evaluation.csv", good, PAPER)
+    _evaluation(tmp_path / "seed3" / "evaluation.csv", bad, PAPER)
+    df = SD.judge(tmp_path, [0, 3]).set_index(["seed", "group"])
+    assert df["ok"].loc[0].all()
+    assert df.loc[(0, "paper"), "force_cut"] == pytest.approx(0.6)
+    assert not df.loc[(3, "paper"), "ok_reconfigures"] and df.loc[(3, "paper"), "ok_force"]
+    assert not df.loc[(3, "held_out"), "ok_force"] and not df.loc[(3, "held_out"), "ok_peak"]
+    assert not df.loc[(3, "partners"), "ok_no_fall"] and df.loc[(3, "partners"), "ok_force"]
+    text = SD.format_table(df.reset_index())
+    assert "seeds meeting every check: 0 of 2" in text
+    assert "x (reconfigures)" in text and "x (force, peak)" in text
+
+
+def test_finished_seeds_are_kept_and_the_table_written(tmp_path, capsys):
+    for s in (1, 2):
+        _evaluation(tmp_path / f"seed{s}" / "evaluation.csv", {g: _group(2.0) for g in SD.GROUPS}, PAPER)
+    (tmp_path / SD.SEEDS).write_text(json.dumps({"seeds": [1, 2], "flags": ["--budget", "8"], "calls": {}}))
+    assert SD.main(["--out", str(tmp_path), "--seeds", "1,2", "--budget", "8"]) == 0
+    err = capsys.readouterr().err
+    assert "seed 1: finished" in err and "seed 2: finished" in err
+    table = pd.read_csv(tmp_path / "seeds.csv")
+    assert list(table["seed"]) == [1, 1, 1, 2, 2, 2] and table["ok"].all()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seeds", "0,x"], "--seeds takes non-negative integers, got 'x'"),
+    (["--seeds", "1,1"], "--seeds repeats a seed"),
+    (["--seeds", ""], "--seeds is empty"),
+    (["--seed", "3"], "--seed is set by tune.seeds itself"),
+    (["--resume", "x"], "--resume is set by tune.seeds itself"),
+])
+def test_bad_input_is_one_line(tmp_path, capsys, argv, message):
+    assert SD.main(["--out", str(tmp_path / "d"), *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_other_flags_on_a_started_directory_and_a_foreign_directory_are_refused(tmp_path, capsys):
+    (tmp_path / SD.SEEDS).write_text(json.dumps({"seeds": [0, 1], "flags": [], "calls": {}}))
+    assert SD.main(["--out", str(tmp_path), "--seeds", "0,1", "--budget", "8"]) == 2
+    assert "was started with --seeds 0,1 and flags (none)" in capsys.readouterr().err
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "best_params.json").write_text("{}")
+    assert SD.main(["--out", str(other)]) == 2
+    assert "not empty and not a tune.seeds directory" in capsys.readouterr().err
