@@ -110,7 +110,7 @@ def main(argv=None) -> int:
             print(json.dumps(rows[-1]), flush=True)
 
     for b in [int(x) for x in args.controller_batches.split(",") if x]:
-        rows.append(_controller_row(robot, b, min(n, 2000), args.precision, command))
+        rows.append(_controller_row(robot, b, min(n, 2000), args.precision, command, device_name))
         print(json.dumps(rows[-1]), flush=True)
 
     open_batches = [int(x) for x in args.open_loop_batches.split(",") if x]
@@ -234,7 +234,7 @@ def _c_loop_row(robot, sc, n, batch, threads, groups, precision, command):
                 steps_per_s=batch * n / elapsed, peak_bytes=None, command=command)
 
 
-def _controller_row(robot, batch, steps, precision, command):
+def _controller_row(robot, batch, steps, precision, command, device_name):
     """The controller's step alone: `steps` steps of a batch of the working gains varied by 10 %, the
     sensed pose (the rest pose) moved by 1e-6 rad a step, in one compiled scan."""
     import os
@@ -270,7 +270,8 @@ def _controller_row(robot, batch, steps, precision, command):
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(params, state))
     run = time.perf_counter() - t0
-    return dict(device=f"cpu: {os.cpu_count()} cores", batch=batch, horizon_steps=steps, precision=precision,
+    where = f"cpu: {os.cpu_count()} cores" if jax.default_backend() == "cpu" else device_name
+    return dict(device=where, batch=batch, horizon_steps=steps, precision=precision,
                 mode="controller", compile_s=round(first - run, 2), run_s=round(run, 3), steps_per_s=batch * steps / run,
                 us_per_robot_step=round(run / (batch * steps) * 1e6, 2), peak_bytes=None, command=command)
 

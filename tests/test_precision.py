@@ -57,3 +57,21 @@ def test_importing_the_package_selects_the_cpu_loop_emitter_unless_told(given, e
                        capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[-1] == expected
+
+
+@pytest.mark.parametrize("flags, jaxlib, expected", [
+    ("", (0, 10), "--xla_cpu_use_fusion_emitters=false"),
+    ("--xla_dump_to=/dev/null", (0, 9), "--xla_dump_to=/dev/null --xla_cpu_use_fusion_emitters=false"),
+    ("", (0, 11), ""),  # XLA there aborts on the flag as unknown
+    ("--xla_dump_to=/dev/null", (1, 0), "--xla_dump_to=/dev/null"),
+    ("", None, ""),  # no jaxlib metadata: nothing is assumed
+    ("--xla_cpu_use_fusion_emitters=true", (0, 10), "--xla_cpu_use_fusion_emitters=true"),
+])
+def test_the_loop_emitter_flag_only_where_jaxlib_knows_it(flags, jaxlib, expected):
+    assert precision.with_cpu_loop_emitter(flags, jaxlib) == expected
+
+
+def test_jaxlib_version_is_the_installed_one():
+    import jaxlib
+
+    assert precision.jaxlib_version() == tuple(int(x) for x in jaxlib.__version__.split(".")[:2])

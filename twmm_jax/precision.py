@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import re
 
 import jax
 
@@ -11,14 +12,36 @@ DEFAULT_CACHE_DIR = pathlib.Path(os.environ.get("TWMM_JAX_CACHE", pathlib.Path.h
 # XLA:CPU's legacy loop emitter, not its fusion emitters: the controller's step, elementwise
 # arithmetic on each robot's scalars (kinematics.py), runs 2 to 3 times faster with it on this
 # project's CPU (benchmarks/NOTES.md, 12). Set here, when twmm_jax is first imported, since XLA reads
-# XLA_FLAGS once, when its first backend starts; a user's own setting of the flag is kept.
+# XLA_FLAGS once, when its first backend starts; a user's own setting of the flag is kept. Only for
+# jaxlib before LOOP_EMITTER_GONE: XLA there no longer knows the flag, and an unknown flag in
+# XLA_FLAGS aborts the process when the first backend starts (seen with jaxlib 0.11.2 on a GPU).
 CPU_FUSION_FLAG = "--xla_cpu_use_fusion_emitters=false"
+LOOP_EMITTER_GONE = (0, 11)
+
+
+def jaxlib_version() -> tuple[int, ...] | None:
+    """The installed jaxlib's (major, minor), read from its metadata (no backend is started)."""
+    from importlib import metadata
+
+    try:
+        numbers = re.findall(r"\d+", metadata.version("jaxlib"))
+    except metadata.PackageNotFoundError:
+        return None
+    return tuple(int(n) for n in numbers[:2])
+
+
+def with_cpu_loop_emitter(flags: str, jaxlib: tuple[int, ...] | None) -> str:
+    """XLA_FLAGS with CPU_FUSION_FLAG added where this jaxlib knows it and the user has not set it."""
+    if "xla_cpu_use_fusion_emitters" in flags or jaxlib is None or jaxlib >= LOOP_EMITTER_GONE:
+        return flags
+    return (flags + " " + CPU_FUSION_FLAG).strip()
 
 
 def _use_cpu_loop_emitter() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + CPU_FUSION_FLAG).strip()
+    new = with_cpu_loop_emitter(flags, jaxlib_version())
+    if new != flags:
+        os.environ["XLA_FLAGS"] = new
 
 
 _use_cpu_loop_emitter()
