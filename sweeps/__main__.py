@@ -26,7 +26,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--devices", type=int, default=None, help="use only this many local devices")
     r.add_argument("--precision", choices=("float32", "float64"), default="float32")
     r.add_argument("--deterministic", action="store_true",
-                   help="XLA's deterministic GPU kernels: the same rows give the same bits (cost: README)")
+                   help="XLA's deterministic GPU kernels: the same rows give the same bits (cost: docs/gpu.md)")
     r.add_argument("--resume", action="store_true", help="continue a sweep in --out, skipping rows written")
     r.add_argument("--no-progress", action="store_true")
     s = sub.add_parser("summarize", help="best rows, Pareto front and sensitivity plots of a dataset")

@@ -36,8 +36,8 @@ def test_defaults_resolve_for_cpu_and_gpu():
     assert M.iterations_for("cmaes", gpu, len(C.DEFAULT_PARAMS), n_sc) == 6 and gpu["popsize"] == 256
     assert {"follow_d", "follow_m", "load_bandwidth", "v_a", "alpha"} <= set(C.DEFAULT_PARAMS) <= set(P.TUNABLE)
     assert "q0_weight" not in P.TUNABLE
-    # both searches price the balance deviation harder than the loss's own scale (README, "The CPU
-    # default", "GPU"); a flag still sets it on either
+    # both searches price the balance deviation harder than the loss's own scale (docs/tuning.md,
+    # "The CPU default"; docs/gpu.md); a flag still sets it on either
     # and guard it against the base gains' (cost.LossWeights.guard, off in the library)
     assert C.defaults(False)["weights"] == C.defaults(True)["weights"] == {**cost.LossWeights()._asdict(),
                                                                            "balance_scale": 0.02, "guard": 30.0}

@@ -1,5 +1,5 @@
 """tune.sensitivity: the one-at-a-time candidates and the CLI's refusals (the table itself is a
-forward evaluation through tune.problem, tested in test_tune.py; its run is in the README)."""
+forward evaluation through tune.problem, tested in test_tune.py; its run is in docs/tuning.md)."""
 import numpy as np
 import pytest
 

@@ -22,7 +22,7 @@ compilation (every mistake a one-line ValueError naming the key or value).
     engine = "auto"              # forward rollouts (cmaes, random, evaluation): mjx | c | auto (c on a CPU)
     gradient_mode = "reverse"    # reverse | forward (the gradient always runs on MJX)
     truncate_every = 0           # stop gradients through the state every N trace rows (0: never)
-    deterministic = false        # XLA's deterministic GPU kernels: the same run gives the same bits (cost: README)
+    deterministic = false        # XLA's deterministic GPU kernels: the same run gives the same bits (cost: docs/gpu.md)
     streams = 1                  # cmaes / random on a CPU: processes a generation's rollouts run in at once
 
     [bounds]                     # per tuned parameter, [low, high] (default: DEFAULT_BOUNDS)
@@ -94,22 +94,22 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # on the whole scenario, the held-out set and the partner range. Drawn, not the paper's walk, since
 # the yaw following (d8d98ad): on the walk the search's gains fell in the partner range's fast
 # 2.5 kg carry and the held-out 0.5 m/s one, which no walk asks for; drawn, they fell nowhere
-# (README, "The CPU default"). Before the yaw following drawn partners did worse at this budget.
+# (docs/tuning.md, "The CPU default"). Before the yaw following drawn partners did worse at this budget.
 # Eight: what the 15 minutes asked hold on this 2-core machine in a fast hour since the buckets share
 # one host loop (c_loop.over_sets, benchmarks/NOTES.md 11). Before it seven did (13.4 minutes; nine,
 # before the balance guard's reference rollouts, took 17.6 in a slow hour); in a slow hour neither
-# fits (README, "The CPU default").
+# fits (docs/tuning.md, "The CPU default").
 # The whole scenario, not its first 20 s: gains tuned on 20 s fell after them (at 26.9 s on the
-# paper's scenario; README, "The CPU default"). MJX's gradient on this CPU runs at ~1 % of the C
-# engine's speed (README, "Tuning").
+# paper's scenario; docs/tuning.md, "The CPU default"). MJX's gradient on this CPU runs at ~1 % of the C
+# engine's speed (docs/tuning.md).
 # Both sizes' searches price the balance deviation 2.5x harder than LossWeights' 0.05 rad: at 0.02 rad
-# the GPU's search kept the working gains' balance and transferred better held out (README, "GPU"),
+# the GPU's search kept the working gains' balance and transferred better held out (docs/gpu.md),
 # and so did the CPU's once the stability term left a fall's frozen rows out (600eba5): one run each
 # at 3203a97, 0.05 rad gave twice the working gains' balance deviation everywhere, 0.02 rad less
-# than theirs everywhere and more of the force saving on the paper's scenario (README, "The CPU default").
+# than theirs everywhere and more of the force saving on the paper's scenario (docs/tuning.md, "The CPU default").
 # And both guard the balance (cost.LossWeights.guard): at 0.02 rad alone, the CPU default's search at
 # 62f14b6 still bought the force with it (0.0139 rad against the working gains' 0.0055 on the
-# paper's scenario, a limit cycle in k through the hold: README, "The CPU default"). The guard
+# paper's scenario, a limit cycle in k through the hold: docs/tuning.md, "The CPU default"). The guard
 # holds each training scenario's deviation under the base gains' own: 10 % over it costs 3.2, as
 # much as that run's whole force saving on the paper's scenario (17.5 to 1.9 N RMS: 3.1), so a
 # candidate that balances worse than the base ranks behind one that does not.
@@ -123,7 +123,7 @@ CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", 
 # A GPU takes the full size: CMA-ES on MJX over the paper's whole scenario and 15 partners, 256
 # candidates a generation (4,096 rollouts in one batch: 66 s a generation on one H200), 6 generations.
 # The gradient over the whole scenario costs ~5 ms a step in sequence whatever the batch (over 4 h
-# for 60 iterations: README, "GPU"); a larger population is nearly free.
+# for 60 iterations: docs/gpu.md); a larger population is nearly free.
 GPU_PARTNERS, GPU_POPSIZE, GPU_GENERATIONS = 15, 256, 6
 GPU_SIZE = {"tune": {"method": "cmaes", "popsize": GPU_POPSIZE,
                      "budget": GPU_GENERATIONS * GPU_POPSIZE * (1 + GPU_PARTNERS)},  # rollouts: the paper's + partners

@@ -2,7 +2,7 @@
 balance, one at a time: the working paper gains with one parameter divided and multiplied by a
 factor (3 by default), evaluated on the default tuning run's training set (the same problem,
 engine, horizon and loss as `python -m tune.optimize` on this device). The evidence behind the
-default tuned set (params.DEFAULT_TUNED; README, "Which parameters are tuned").
+default tuned set (params.DEFAULT_TUNED; docs/tuning.md, "Which parameters are tuned").
 
     python -m tune.sensitivity [--factor 3] [--params a,b,...] [--out FILE.csv]
 """

@@ -157,7 +157,7 @@ def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: Re
     deviation under the reference's; the configuration term's hinge starts at the larger of
     configuration_target and the reference's ratio: a scenario whose hold is too short for the base
     gains to reconfigure in asks no faster reconfiguration than theirs (a drawn partner's 6 s hold:
-    README, "Partners over their own length"). None: the guard term is 0, the hinge at configuration_target."""
+    docs/tuning.md, "The CPU default"). None: the guard term is 0, the hinge at configuration_target."""
     f = trace.f_hum[:, :2]
     f2 = jnp.sum(f * f, axis=1)
     burden = _safe_sqrt(jnp.mean(f2)) / weights.force_scale

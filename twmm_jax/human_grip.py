@@ -77,7 +77,7 @@ def main(argv=None) -> int:
 
 
 def markdown(df) -> str:
-    """The README's table."""
+    """The table docs/fidelity.md shows."""
     lines = ["| grip | gains | joint 6 turns | max joint 6 rate rad/s | RMS / peak F_hum N | balance rad | fell "
              "| V end / V moving |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in df.itertuples():

@@ -5,7 +5,7 @@ One row per {V reading: sqrt, det} x {robot: modelled limits, ideal (no torque l
 (which agrees with MJX to ~1e-15 there): whether and when it fell, the RMS and peak human force,
 the time from the stop until the heading settled, V at the end over V while moving, and what
 happened after the stop: how often k changed sign (the reconfiguration dragging the object past
-v_a) and the largest wheel torque. Prints a Markdown table (the README's) and writes it as CSV.
+v_a) and the largest wheel torque. Prints a Markdown table (docs/fidelity.md's) and writes it as CSV.
 """
 from __future__ import annotations
 
@@ -108,7 +108,7 @@ def linearised(robot, params) -> str:
 
 
 def markdown(df) -> str:
-    """The README's table."""
+    """The table docs/fidelity.md shows."""
     def s(v, fmt):
         return "-" if v != v else format(v, fmt)  # NaN -> '-'
 

@@ -217,7 +217,7 @@ def animate(trace, robot, path, *, frame_every: float = 0.05, title: str = "") -
 
 
 def frame_strip(trace, robot, path, times) -> pathlib.Path:
-    """Top views of the run at the given times side by side (a still of the animation, for the README)."""
+    """Top views of the run at the given times side by side (a still of the animation, for the README's first figure)."""
     t = np.asarray(trace.t)
     rows = [int(np.argmin(np.abs(t - x))) for x in times]
     pos = _frames(robot, np.asarray(trace.qpos)[rows])

@@ -41,7 +41,7 @@ class Params(NamedTuple):
 
 TABLE_IV = Params()  # the paper's Table IV, as printed
 # The working gains: Table IV with the configuration pair of eq. (34) lowered, the one change this
-# model needs (README, "The paper's system as printed"; `python -m twmm_jax.paper_table` shows each
+# model needs (docs/fidelity.md; `python -m twmm_jax.paper_table` shows each
 # reading and limit). With Table IV's K_p^phi = 1e6 (V = det(J' J'^T)) the reconfiguration after the
 # stop turns the platform at the wheels' torque limit; the turn drags the object past v_a, k flips
 # back to +1 and the platform chatters between the two configurations with the human's force near
@@ -59,13 +59,13 @@ TUNABLE = ("posture_kp", "posture_kv", "wheel_kp", "wheel_kv", "config_kp", "con
 # The tuner's default set: every tunable gain. `python -m tune.sensitivity` (each gain /3 and x3 on
 # the default run's training set) shows posture_kp/kv, g_dob, g_rob and imp_m moving the loss by
 # under 4 % and the wheel gains setting the balance, but the default runs that left them out did
-# worse on the held-out set (README, "Which parameters are tuned"), so the default keeps them all.
+# worse on the held-out set (docs/tuning.md, "Which parameters are tuned"), so the default keeps them all.
 DEFAULT_TUNED = TUNABLE
 
 # Where the working gains leave a term off (0), the range a search or a sweep spans instead of a
 # decade about the working value: follow_yaw from a yaw inertia of 10 kg m^2 to one of 0.01 kg m^2
 # (the robot's own about its axle, from the MJCF, lies between); a search starts at its geometric
-# middle (tune.transform.start_theta). README, "The yaw following".
+# middle (tune.transform.start_theta). docs/tuning.md, "The yaw following".
 OFF_TERM_RANGES: dict[str, tuple[float, float]] = {"follow_yaw": (0.1, 100.0)}
 
 # The named starting points: the untuned fields of a tuning run or a sweep, by name.
