@@ -1,0 +1,51 @@
+"""turning.py: the turning carries' trajectories, the wheels' floor contact read from a qpos (against
+mj_forward's contacts), the roll of the body, and bad input answered by a one-line error."""
+import mujoco
+import numpy as np
+import pytest
+
+from twmm_jax import human, sim
+from twmm_jax import turning as TU
+
+
+def test_a_carry_turns_ninety_degrees_at_its_speed_then_stops():
+    sc = TU.carry(2.0, 0.3, 2.0, 1.5, 9.81)
+    _, vel, _ = human.desired(sc, np.float64(3.0))
+    np.testing.assert_allclose(np.asarray(vel), [0.3, 0.0], atol=1e-12)  # along W X before the turn
+    _, vel, _ = human.desired(sc, np.float64(5.5))
+    np.testing.assert_allclose(np.asarray(vel), [0.0, 0.3], atol=1e-12)  # along W Y after it
+    _, vel, _ = human.desired(sc, np.float64(human.duration(sc)))
+    np.testing.assert_allclose(np.asarray(vel), [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(sc.human_k), 2.0 * np.asarray(human.TSUJI_K))
+    assert float(sc.object_weight) == pytest.approx(2.0 * 9.81)
+    assert TU.carry_name(2.0, 0.3, 2.0, 3.0) == "2.0kg-x2.0-0.30-turn3s"
+
+
+def test_wheel_contacts_at_rest_and_lifted(robot):
+    q = np.asarray(sim.rest_qpos(robot), float)
+    lifted = q.copy()
+    lifted[2] += 0.01  # the whole robot 1 cm up: neither wheel touches
+    depth = TU.wheel_contacts(robot, np.stack([q, lifted]))
+    m, d = robot.mj_model, mujoco.MjData(robot.mj_model)
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    wheels = {m.geom("wheel_r").id, m.geom("wheel_l").id}
+    expected = min(c.dist for c in d.contact[:d.ncon] if {c.geom1, c.geom2} & wheels)
+    np.testing.assert_allclose(depth[0], expected, atol=1e-12)  # both wheels at the same depth
+    assert np.isnan(depth[1]).all()
+
+
+def test_roll_of_a_body_turned_about_its_x_axis():
+    q = np.zeros((1, 15))
+    a = 0.2
+    q[0, 3:7] = [np.cos(a / 2), np.sin(a / 2), 0.0, 0.0]
+    assert TU.roll_of(q)[0] == pytest.approx(a)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--trace", "9kg"], "unknown carry '9kg'; known: 0.5kg-x0.5-0.30"),
+    (["--tuned", "/nonexistent/best_params.json"], "is not a file"),
+])
+def test_bad_input_is_one_line(capsys, argv, message):
+    assert TU.main(argv) == 2
+    assert message in capsys.readouterr().err

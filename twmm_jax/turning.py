@@ -1,0 +1,205 @@
+"""python -m twmm_jax.turning: carries through a 90-degree turn, where and why gain sets fall.
+
+    python -m twmm_jax.turning                         # the grid below, both robot variants
+    python -m twmm_jax.turning --variant ideal --trace 2.0kg-x2.0-0.30   # one carry's failure, row by row
+
+Each carry: at rest 1 s, speed up over 1 s to `speed` along W X, 1.5 s on, turn to W Y over
+`turn` s, 1 s on, stop over 1 s, hold 3 s; the partner's impedance a factor of Tsuji's, the object
+`mass` kg. The grid is the partner range the tuner states: 0.5 to 2 kg at 0.3 m/s and 2.5 kg at
+0.2 m/s, partners of half, once and twice Tsuji's impedance, a 1.5 s turn (and a 3 s one for 2 kg),
+each with the working paper gains, Table IV's and the CPU default's tuned gains
+(`docs/tune_cpu_8gen/best_params.json`, or `--tuned FILE`), in MuJoCo's C engine, float64.
+
+Per carry and gain set: the fall (time), the simulation's divergence, the RMS and peak human
+force, the largest lateral reach of the arm (x_err along Sigma_R Y), the first moment a wheel
+left the floor (no contact at a trace row, mj_forward on its qpos) and the largest roll of the
+body. `--trace NAME` prints that carry's rows around its first lift-off or fall: the wheels'
+contact depth, rates and torques, the pitch and its command, k and the human force.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+GRID = [(m, 0.3, f, 1.5) for m in (0.5, 1.0, 1.5, 2.0) for f in (0.5, 1.0, 2.0)] + \
+       [(2.5, 0.2, f, 1.5) for f in (0.5, 1.0, 2.0)] + [(2.0, 0.3, f, 3.0) for f in (0.5, 1.0, 2.0)]
+TUNED = pathlib.Path(__file__).resolve().parent.parent / "docs" / "tune_cpu_8gen" / "best_params.json"
+
+
+def carry_name(mass: float, speed: float, factor: float, turn: float) -> str:
+    return f"{mass:.1f}kg-x{factor:.1f}-{speed:.2f}" + ("" if turn == 1.5 else f"-turn{turn:g}s")
+
+
+def carry(mass: float, speed: float, factor: float, turn: float, gravity: float):
+    """The carry as a human.Scenario (see the module docstring)."""
+    import numpy as np
+
+    from twmm_jax import human
+
+    t, v = human.segments((1.0, (0, 0)), (1.0, (speed, 0)), (1.5, (speed, 0)), (turn, (0, speed)),
+                          (1.0, (0, speed)), (1.0, (0, 0)), (3.0, (0, 0)))
+    return human.make_scenario(t, v, human_m=factor * np.asarray(human.TSUJI_M), human_d=factor * np.asarray(human.TSUJI_D),
+                               human_k=factor * np.asarray(human.TSUJI_K), object_weight=mass * gravity)
+
+
+def gain_sets(tuned_path: pathlib.Path) -> dict:
+    from twmm_jax.control import params as P
+
+    best = json.loads(tuned_path.read_text())["all_tuned_params"]
+    tuned = P.PAPER._replace(**{k: v for k, v in best.items() if k in P.Params._fields})
+    return {"paper": P.PAPER, "table_iv": P.TABLE_IV, "tuned": tuned}
+
+
+def wheel_contacts(robot, qpos):
+    """(rows, 2) contact depth of the right and left wheel on the floor, m (nan: not touching)."""
+    import mujoco
+    import numpy as np
+
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    wheels = [m.geom(name).id for name in ("wheel_r", "wheel_l")]
+    out = np.full((len(qpos), 2), np.nan)
+    for i, q in enumerate(qpos):
+        if not np.all(np.isfinite(q)):
+            continue
+        d.qpos[:] = q
+        mujoco.mj_forward(m, d)
+        for c in d.contact[:d.ncon]:
+            for w, g in enumerate(wheels):
+                if g in (c.geom1, c.geom2):
+                    out[i, w] = np.fmin(out[i, w], c.dist) if np.isfinite(out[i, w]) else c.dist
+    return out
+
+
+def roll_of(qpos):
+    import numpy as np
+
+    w, x, y, z = qpos[:, 3], qpos[:, 4], qpos[:, 5], qpos[:, 6]
+    return np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+
+
+def run(variant: str, tuned_path: pathlib.Path):
+    """The grid's traces on one robot variant: (robot, carries, gain names, Trace with axes (gains, carries))."""
+    import jax
+    import jax.numpy as jnp
+
+    from twmm_jax import c_loop, human, sim
+    from twmm_jax import robot as rb
+    from twmm_jax.control import params as P
+
+    robot = rb.load(variant=variant)
+    g = float(robot.geometry.gravity)
+    carries = {carry_name(*c): carry(*c, g) for c in GRID}
+    gains = gain_sets(tuned_path)
+    n = max(sim.n_steps_for(robot, human.duration(s)) for s in carries.values())
+    stack = lambda trees: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *trees)  # noqa: E731
+    loop = c_loop.make_batch_rollout(robot, n)
+    trace = c_loop.over_set(loop, stack([P.as_arrays(p) for p in gains.values()]), stack(list(carries.values())))
+    return robot, carries, list(gains), trace
+
+
+def table(robot, variant, carries, gains, trace, dt):
+    import numpy as np
+
+    from twmm_jax import human
+
+    rows = []
+    for a, gname in enumerate(gains):
+        for b, (cname, sc) in enumerate(carries.items()):
+            keep = np.asarray(trace.t[a, b]) <= human.duration(sc) + 1e-9
+            tr = {k: np.asarray(v[a, b])[keep] for k, v in trace._asdict().items()}
+            fell = tr["fallen"]
+            upright = ~fell
+            f = np.linalg.norm(tr["f_hum"][:, :2], axis=1)
+            contact = wheel_contacts(robot, tr["qpos"])
+            lifted = np.isnan(contact).any(axis=1) & upright
+            rows.append({
+                "variant": variant, "gains": gname, "carry": cname,
+                "fell_at": float(tr["t"][np.argmax(fell)]) if fell.any() else None,
+                "diverged": bool(tr["diverged"].any()),
+                "force_rms": float(np.sqrt(np.mean(f[upright] ** 2))) if upright.any() else float("nan"),
+                "force_peak": float(f[upright].max()) if upright.any() else float("nan"),
+                "reach_y_max": float(np.abs(tr["x_err"][upright, 1]).max()) if upright.any() else float("nan"),
+                "wheel_lift_at": float(tr["t"][np.argmax(lifted)]) if lifted.any() else None,
+                "roll_max": float(np.abs(roll_of(tr["qpos"][upright])).max()) if upright.any() else float("nan"),
+            })
+    return rows
+
+
+def format_rows(rows) -> str:
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    out = [f"{'variant':<9}{'gains':<10}{'carry':<22}{'fell at s':>10}{'diverged':>9}{'RMS N':>8}{'peak N':>8}"
+           f"{'reach y m':>10}{'wheel off s':>12}{'roll rad':>9}"]
+    for r in rows:
+        out.append(f"{r['variant']:<9}{r['gains']:<10}{r['carry']:<22}{fmt(r['fell_at']):>10}{str(r['diverged']):>9}"
+                   f"{r['force_rms']:8.1f}{r['force_peak']:8.1f}{r['reach_y_max']:10.3f}{fmt(r['wheel_lift_at']):>12}"
+                   f"{r['roll_max']:9.4f}")
+    return "\n".join(out)
+
+
+def print_trace(robot, carries, gains, trace, name: str, gain: str) -> None:
+    """One carry's rows around its first wheel lift-off (or fall): what the controller and the floor did."""
+    import numpy as np
+
+    a, b = gains.index(gain), list(carries).index(name)
+    tr = {k: np.asarray(v[a, b]) for k, v in trace._asdict().items()}
+    contact = wheel_contacts(robot, tr["qpos"])
+    lifted = np.isnan(contact).any(axis=1) & ~tr["fallen"]
+    event = int(np.argmax(lifted)) if lifted.any() else int(np.argmax(tr["fallen"])) if tr["fallen"].any() else len(tr["t"]) - 1
+    dt = float(tr["t"][1] - tr["t"][0])
+    rates = np.gradient(tr["qpos"][:, 7:9], dt, axis=0)
+    print(f"{name} with the {gain} gains: rows around {'the first wheel lift-off' if lifted.any() else 'the fall'} "
+          f"(contact depth mm; nan: the wheel is off the floor)")
+    print(f"{'t':>6} {'depth r':>8} {'depth l':>8} {'rate r':>7} {'rate l':>7} {'torque r':>9} {'torque l':>9} "
+          f"{'q0':>7} {'q0_cmd':>7} {'k':>5} {'phi_dot':>8} {'F_x':>7} {'F_y':>7} {'reach y':>8} fell")
+    for i in range(max(0, event - 60), min(len(tr["t"]), event + 60), 5):
+        print(f"{tr['t'][i]:6.2f} {1e3 * contact[i, 0]:8.2f} {1e3 * contact[i, 1]:8.2f} {rates[i, 0]:7.2f} {rates[i, 1]:7.2f} "
+              f"{tr['ctrl'][i, 0]:9.1f} {tr['ctrl'][i, 1]:9.1f} {tr['q0'][i]:7.3f} {tr['q0_cmd'][i]:7.3f} {tr['k'][i]:5.2f} "
+              f"{tr['phi_dot'][i]:8.2f} {tr['f_hum'][i, 0]:7.1f} {tr['f_hum'][i, 1]:7.1f} {tr['x_err'][i, 1]:8.3f} "
+              f"{int(tr['fallen'][i])}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m twmm_jax.turning", description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="\n".join(__doc__.splitlines()[2:]))
+    ap.add_argument("--variant", choices=("modelled", "ideal", "both"), default="both")
+    ap.add_argument("--tuned", default=str(TUNED), help="a run's best_params.json (its all_tuned_params)")
+    ap.add_argument("--trace", default=None, help="print this carry's rows around its first lift-off or fall")
+    ap.add_argument("--trace-gains", default="paper", choices=("paper", "table_iv", "tuned"))
+    ap.add_argument("--out", default=None, help="write the table as CSV here")
+    args = ap.parse_args(argv)
+    names = [carry_name(*c) for c in GRID]
+    if args.trace is not None and args.trace not in names:
+        print(f"error: unknown carry {args.trace!r}; known: {', '.join(names)}", file=sys.stderr)
+        return 2
+    tuned = pathlib.Path(args.tuned)
+    if not tuned.is_file():
+        print(f"error: --tuned {tuned} is not a file", file=sys.stderr)
+        return 2
+    from twmm_jax import precision
+
+    precision.set_precision("float64")
+    rows = []
+    for variant in (("modelled", "ideal") if args.variant == "both" else (args.variant,)):
+        t0 = time.perf_counter()
+        robot, carries, gains, trace = run(variant, tuned)
+        rows += table(robot, variant, carries, gains, trace, robot.dt)
+        print(f"{variant}: {len(gains)} gain sets x {len(carries)} carries in {time.perf_counter() - t0:.0f} s",
+              file=sys.stderr)
+        if args.trace:
+            print_trace(robot, carries, gains, trace, args.trace, args.trace_gains)
+    print(format_rows(rows))
+    if args.out:
+        import pandas as pd
+
+        pd.DataFrame(rows).to_csv(args.out, index=False)
+        print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
