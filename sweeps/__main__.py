@@ -70,8 +70,8 @@ def _run(args) -> int:
             raise ValueError(f"--rows must be positive, got {args.rows}")
         space = space._replace(rows=args.rows)
     if args.horizon is not None:
-        if not args.horizon > 0:
-            raise ValueError(f"--horizon must be positive, got {args.horizon}")
+        if not 0 < args.horizon < float("inf"):
+            raise ValueError(f"--horizon must be a positive, finite number of seconds, got {args.horizon}")
         space = space._replace(horizon=args.horizon)
     from twmm_jax import devices as D
     from twmm_jax import precision

@@ -98,17 +98,18 @@ def from_dict(raw: dict[str, Any]) -> Space:
     if design not in DESIGNS:
         raise ValueError(f"unknown design {design!r}; known: {', '.join(DESIGNS)}")
     rows = raw.get("rows", 1024)
-    if not isinstance(rows, int) or rows < 1:
+    if not isinstance(rows, int) or isinstance(rows, bool) or rows < 1:
         raise ValueError(f"rows must be a positive integer, got {rows!r}")
     seed = raw.get("seed", 0)
-    if not isinstance(seed, int):
+    if not isinstance(seed, int) or isinstance(seed, bool):
         raise ValueError(f"seed must be an integer, got {seed!r}")
     base = raw.get("base", "paper")
     if base not in P.BASES:
         raise ValueError(f"unknown base {base!r}; known: {', '.join(P.BASES)}")
     horizon = raw.get("horizon")
-    if horizon is not None and (not isinstance(horizon, (int, float)) or not horizon > 0):
-        raise ValueError(f"horizon must be a positive number of seconds, got {horizon!r}")
+    if horizon is not None and (not isinstance(horizon, (int, float)) or isinstance(horizon, bool)
+                                or not 0 < horizon < math.inf):
+        raise ValueError(f"horizon must be a positive, finite number of seconds, got {horizon!r}")
     params = raw.get("params", {})
     if not isinstance(params, dict) or not params:
         raise ValueError("the space names no [params.<field>] to sweep")

@@ -115,6 +115,10 @@ def test_default_space_is_valid_and_inside_bounds():
     (_space(colour="red"), "unknown space key 'colour'"),
     (_space(params={}), "names no"),
     (_space(scenarios={"names": ["moon"]}), "unknown scenario 'moon'"),
+    (_space(rows=True), "rows must be a positive integer, got True"),
+    (_space(horizon=float("inf")), "horizon must be a positive, finite number of seconds, got inf"),
+    (_space(scenarios={"n_random": float("inf")}), "n_random must be a non-negative integer, got inf"),
+    (_space(scenarios={"mass_range": [0.5, float("inf")]}), "mass_range must be two finite numbers"),
 ])
 def test_bad_space_is_a_one_line_error(raw, message):
     with pytest.raises(ValueError, match=message) as e:
@@ -133,6 +137,9 @@ def test_cli_errors_come_before_compiling(tmp_path, space_file, capsys):
     assert "cannot write to" in capsys.readouterr().err
     assert cli.main(["run", "--space", str(space_file), "--out", str(tmp_path / "y"), "--chunk-size", "0"]) == 2
     assert "--chunk-size must be a positive number of rows, got 0" in capsys.readouterr().err
+    assert cli.main(["run", "--space", str(space_file), "--out", str(tmp_path / "z"), "--horizon", "inf"]) == 2
+    assert "--horizon must be a positive, finite number of seconds, got inf" in capsys.readouterr().err
+    assert not (tmp_path / "z").exists()  # nothing written
 
 
 # ---- the dataset ----------------------------------------------------------------------------

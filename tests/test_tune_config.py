@@ -95,6 +95,9 @@ def test_file_then_flags_override(tmp_path):
     (["--method", "cmaes", "--popsize", "1"], "tune.popsize must be at least 2 for cmaes"),
     (["--streams", "0"], "tune.streams must be a positive integer"),
     (["--method", "gradient", "--streams", "2"], "tune.streams = 2 splits the forward rollouts of cmaes and random"),
+    (["--scenarios.mass_range", "0.5,inf"], "scenarios.mass_range must be two finite numbers 0 < low <= high kg"),
+    (["--scenarios.mass_range", "0.5,nan"], "scenarios.mass_range must be two finite numbers"),
+    (["--evaluate.mass_range", "2,1"], "evaluate.mass_range must be two finite numbers 0 < low <= high kg"),
 ])
 def test_bad_flag_is_a_one_line_error_before_compiling(tmp_path, capsys, argv, message):
     assert O.main([*argv, "--out", str(tmp_path / "run")]) == 2
@@ -110,6 +113,12 @@ def test_bad_flag_is_a_one_line_error_before_compiling(tmp_path, capsys, argv, m
     ("[tune]\noptimizer = 'adamm'\n", "unknown optimizer 'adamm'"),
     ("[tune\n", "is not valid TOML"),
     ("[tune]\ndeterministic = 'yes'\n", "tune.deterministic must be true or false, got 'yes'"),
+    ("[tune]\nbudget = true\n", "tune.budget must be a non-negative integer, got True"),
+    ("[weights]\nburden = true\n", "weights.burden must be a finite number >= 0, got True"),
+    ("[scenarios]\nn_random = inf\n", "scenarios.n_random must be a non-negative integer, got inf"),
+    ("[scenarios]\nn_random = true\n", "scenarios.n_random must be a non-negative integer, got True"),
+    ("[scenarios]\nmass_range = [0.5, inf]\n", "scenarios.mass_range must be two finite numbers"),
+    ("[bounds]\nimp_k = [true, 500.0]\n", "bounds.imp_k must be [low, high], got [True, 500.0]"),
 ])
 def test_bad_config_file_is_a_one_line_error(tmp_path, capsys, text, message):
     f = tmp_path / "c.toml"

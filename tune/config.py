@@ -205,7 +205,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     if not isinstance(t["deterministic"], bool):
         raise ValueError(f"tune.deterministic must be true or false, got {t['deterministic']!r}")
     for key in ("seed", "budget", "popsize", "truncate_every"):
-        if not isinstance(t[key], int) or t[key] < 0:
+        if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 0:
             raise ValueError(f"tune.{key} must be a non-negative integer, got {t[key]!r}")
     if t["streams"] > 1 and t["method"] == "gradient":
         raise ValueError(f"tune.streams = {t['streams']} splits the forward rollouts of cmaes and random; "
@@ -232,7 +232,8 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     base = P.BASES[t["base"]]
     for n in names:
         b = cfg["bounds"].get(n, DEFAULT_BOUNDS[n])
-        if not (isinstance(b, (list, tuple)) and len(b) == 2 and all(isinstance(x, (int, float)) for x in b)):
+        if not (isinstance(b, (list, tuple)) and len(b) == 2
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in b)):
             raise ValueError(f"bounds.{n} must be [low, high], got {b!r}")
         lo, hi = float(b[0]), float(b[1])
         if not (math.isfinite(lo) and math.isfinite(hi)) or lo >= hi:
@@ -248,7 +249,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
         bounds[n] = [lo, hi]
     cfg["bounds"] = bounds
     for key, value in cfg["weights"].items():
-        if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value < 0:
             raise ValueError(f"weights.{key} must be a finite number >= 0, got {value!r}")
     for section in ("scenarios", "evaluate"):
         spec = S.SetSpec(**cfg[section])

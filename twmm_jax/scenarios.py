@@ -59,6 +59,11 @@ CRUISE_RANGE = (1.0, 3.0)  # s per leg at speed
 RANDOM_HOLD = 6.0  # s at rest after the stop (the held-out and partner sets' hold)
 
 
+def _finite_number(x) -> bool:
+    """A finite int or float, not a bool (which Python counts as an int)."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, (bool, np.bool_)) and bool(np.isfinite(x))
+
+
 def check_spec(spec: SetSpec) -> SetSpec:
     """A one-line ValueError naming what is wrong in a SetSpec."""
     if not spec.names:
@@ -66,13 +71,13 @@ def check_spec(spec: SetSpec) -> SetSpec:
     for n in spec.names:
         if n not in human.SCENARIOS:
             raise ValueError(f"unknown scenario {n!r} in scenarios.names; known: {', '.join(human.SCENARIOS)}")
-    if int(spec.n_random) != spec.n_random or spec.n_random < 0:
+    if not _finite_number(spec.n_random) or int(spec.n_random) != spec.n_random or spec.n_random < 0:
         raise ValueError(f"scenarios.n_random must be a non-negative integer, got {spec.n_random!r}")
-    if not np.isfinite(spec.impedance_sigma) or spec.impedance_sigma < 0:
-        raise ValueError(f"scenarios.impedance_sigma must be >= 0, got {spec.impedance_sigma!r}")
-    lo, hi = spec.mass_range
-    if not (0 < lo <= hi):
-        raise ValueError(f"scenarios.mass_range must be 0 < low <= high kg, got {list(spec.mass_range)}")
+    if not _finite_number(spec.impedance_sigma) or spec.impedance_sigma < 0:
+        raise ValueError(f"scenarios.impedance_sigma must be a finite number >= 0, got {spec.impedance_sigma!r}")
+    bad_range = len(spec.mass_range) != 2 or not all(_finite_number(x) for x in spec.mass_range)
+    if bad_range or not (0 < spec.mass_range[0] <= spec.mass_range[1]):
+        raise ValueError(f"scenarios.mass_range must be two finite numbers 0 < low <= high kg, got {list(spec.mass_range)}")
     if spec.trajectories not in TRAJECTORIES:
         raise ValueError(f"scenarios.trajectories must be one of {', '.join(TRAJECTORIES)}, got {spec.trajectories!r}")
     return spec
