@@ -39,8 +39,19 @@ def write_best(out: pathlib.Path, cfg: dict[str, Any], best: dict[str, Any]) -> 
         "all_tuned_params": {f: float(getattr(tuned, f)) for f in P.FIELDS},
         "bounds": cfg["bounds"],
     }
+    warning = fallen_warning(best)
+    if warning:
+        summary["warning"] = warning
     (out / BEST).write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def fallen_warning(best: dict[str, Any]) -> str | None:
+    """A line saying that the best candidate fell or went non-finite (every candidate did), else None."""
+    if best["fell"] >= 0.5 or not best.get("finite", True) or not np.isfinite(best["loss"]):
+        return (f"WARNING: every candidate fell or went non-finite; the best ({'loss ' + format(best['loss'], '.4g') if np.isfinite(best['loss']) else 'no finite loss'}, "
+                f"falls {best['fell']:.2f}) is not a working controller: widen the search or lengthen the horizon")
+    return None
 
 
 def finish(out: pathlib.Path, cfg: dict[str, Any], problem, history: list[dict[str, Any]], robot, *,
