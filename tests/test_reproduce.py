@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
+import pytest
 from PIL import Image
 
 from twmm_jax import paper_table
@@ -36,6 +37,17 @@ def test_reproduce_cli_unknown_scenario_is_a_one_line_error(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "'nope'" in r.stderr
+
+
+@pytest.mark.parametrize("argv, rows", [(["--horizon", "0.5", "--decimation", "100000"], 0),
+                                        (["--horizon", "0.001"], 0), (["--horizon", "0.05"], 5)])
+def test_a_run_of_too_few_trace_rows_is_a_one_line_error(tmp_path, argv, rows):
+    r = subprocess.run([sys.executable, "-m", "twmm_jax.reproduce", "--out", str(tmp_path / "o"), *argv],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    err = [line for line in r.stderr.splitlines() if "warp" not in line]
+    assert len(err) == 1 and f"gives {rows} trace row(s)" in err[0] and "at least 10" in err[0]
+    assert not list((tmp_path / "o").glob("*"))  # nothing simulated, nothing written
 
 
 def test_paper_table_markdown():

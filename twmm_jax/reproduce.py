@@ -33,6 +33,9 @@ def _parse(argv):
     return ap.parse_args(argv)
 
 
+MIN_ROWS = 10  # trace rows a run must keep for its figures and metrics
+
+
 def main(argv=None) -> int:
     """Run the paper's scenario and write its figures, animation, time series and metrics."""
     args = _parse(argv)
@@ -72,6 +75,11 @@ def main(argv=None) -> int:
     engine = E.default_name() if args.engine == "auto" else args.engine
     gains = P.PAPER if args.gains == "paper" else P.TABLE_IV
     seconds = human.duration(sc) if args.horizon is None else min(args.horizon, human.duration(sc))
+    rows = int(round(seconds / robot.dt)) // args.decimation
+    if rows < MIN_ROWS:  # the figures, the frame strip and the metrics need a trace, not a sample
+        print(f"error: {seconds:g} s at --decimation {args.decimation} gives {rows} trace row(s) of {robot.dt * args.decimation:g} s; "
+              f"at least {MIN_ROWS} are needed: lengthen --horizon or lower --decimation", file=sys.stderr)
+        return 2
     n = sim.n_steps_for(robot, seconds, args.decimation)
     print(f"scenario {args.scenario}: {n} steps of {robot.dt * 1e3:g} ms on the {engine} engine ({jax.default_backend()}, "
           f"{args.precision}); gains: {args.gains}; V = {args.manipulability}; robot: {args.variant}")
