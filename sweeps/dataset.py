@@ -34,7 +34,8 @@ def prepare(out: pathlib.Path, manifest: dict[str, Any], resume: bool) -> None:
     path = out / MANIFEST
     if path.exists():
         old = json.loads(path.read_text())
-        if old.get("sweep_id") != manifest["sweep_id"]:
+        # a sweep that died before its first part holds nothing: another space may take the directory
+        if old.get("sweep_id") != manifest["sweep_id"] and parts(out):
             raise ValueError(f"{out} holds sweep {old.get('sweep_id')} of a different space or precision "
                              f"(this one is {manifest['sweep_id']}); choose another --out")
         if not resume and parts(out):

@@ -260,3 +260,17 @@ def test_sharded_over_four_host_devices_gives_the_same_rows(mjx_reference, tmp_p
     # turns by ~1e-19 rad in 0.1 s; the sharded program may sum in another order)
     np.testing.assert_allclose(df[list(R.METRIC_COLUMNS)].to_numpy(), ref[list(R.METRIC_COLUMNS)].to_numpy(),
                                rtol=1e-9, atol=1e-12)
+
+
+def test_a_sweep_that_died_before_its_first_part_leaves_the_directory_to_any_space(tmp_path):
+    """A manifest with no part beside it (the sweep died before its first chunk) holds no rows: another
+    space's sweep may take the directory; once a part is written, it may not."""
+    from sweeps import dataset
+
+    out = tmp_path / "d"
+    dataset.prepare(out, {"sweep_id": "first"}, resume=False)
+    dataset.prepare(out, {"sweep_id": "second"}, resume=False)  # no part yet: taken over
+    assert json.loads((out / dataset.MANIFEST).read_text())["sweep_id"] == "second"
+    (out / "part-00000.parquet").write_bytes(b"")
+    with pytest.raises(ValueError, match="holds sweep second of a different space"):
+        dataset.prepare(out, {"sweep_id": "third"}, resume=False)
