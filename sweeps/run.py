@@ -43,6 +43,7 @@ def run(space: SP.Space, out: str | pathlib.Path, *, chunk_size: int = 1024, dev
     from twmm_jax import rundir
 
     rundir.refuse_other_kind(out, "sweep")
+    rundir.refuse_foreign(out, "sweep")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -103,3 +103,24 @@ def test_each_cli_refuses_the_other_kind_of_run(tmp_path, capsys):
     assert len(errors) == 2 and "holds a sweep" in errors[0] and "holds a tuning run" in errors[1]
     assert sorted(p.name for p in sweep.iterdir()) == ["_sweep.json"] and sorted(p.name for p in tuning.iterdir()) == [
         "checkpoint.pkl"]
+
+
+def test_each_cli_refuses_a_non_empty_directory_that_is_no_run(tmp_path, capsys):
+    """A directory holding someone else's files is refused with a one-line error, and left as it was;
+    one holding what a run of that kind writes (here a tuning run's config.toml of a run that died
+    before its first checkpoint) is not."""
+    other = tmp_path / "thesis"
+    other.mkdir()
+    (other / "chapter1.tex").write_text("")
+    assert O.main(["--out", str(other)]) == 2
+    assert sweeps_cli.main(["run", "--out", str(other), "--rows", "4", "--engine", "c"]) == 2
+    errors = _errors(capsys)
+    assert len(errors) == 2 and all("is not empty (chapter1.tex) and holds no" in e for e in errors)
+    assert sorted(p.name for p in other.iterdir()) == ["chapter1.tex"]
+    died = tmp_path / "died"
+    died.mkdir()
+    (died / "config.toml").write_text("")
+    rundir.refuse_foreign(died, "tuning run")  # no error: a tuning run's own file
+    (died / "part-00000.parquet").write_bytes(b"")
+    rundir.refuse_foreign(died, "sweep")
+    rundir.refuse_foreign(tmp_path / "absent", "sweep")

@@ -190,6 +190,7 @@ def _run(args, stack) -> int:
             cfg["tune"]["engine"] = "mjx" if gpu else "c"
         out = pathlib.Path(args.out)
         rundir.refuse_other_kind(out, "tuning run")
+        rundir.refuse_foreign(out, "tuning run")
         if (out / CK.CHECKPOINT).exists():
             raise ValueError(f"{out} already holds a tuning run; continue it with --resume {out} or choose another --out")
         try:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import fnmatch
 import os
 import pathlib
 from typing import Iterator
@@ -67,4 +68,21 @@ def refuse_other_kind(directory: str | os.PathLike, kind: str) -> None:
             raise ValueError(f"{directory} holds a {other} ({mark}), not a {kind}; choose another directory")
 
 
-__all__ = ["LOCK", "MARKS", "held", "refuse_other_kind"]
+# what each kind of run writes in its directory (and tune.compare beside a method's run): a non-empty
+# directory holding none of it is someone else's
+OWN = {"tuning run": ("checkpoint.pkl", "config.toml", "history.parquet", "best_params.json", "compare_run.json"),
+       "sweep": ("_sweep.json", "part-*.parquet", "_summary")}
+
+
+def refuse_foreign(directory: str | os.PathLike, kind: str) -> None:
+    """A one-line ValueError when DIR exists, is not empty and holds nothing a `kind` writes (OWN)."""
+    directory = pathlib.Path(directory)
+    if not directory.is_dir():
+        return
+    entries = sorted(p.name for p in directory.iterdir() if not p.name.startswith(LOCK))
+    if entries and not any(fnmatch.fnmatch(name, pattern) for name in entries for pattern in OWN[kind]):
+        shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+        raise ValueError(f"{directory} is not empty ({shown}) and holds no {kind}; choose another directory")
+
+
+__all__ = ["LOCK", "MARKS", "OWN", "held", "refuse_foreign", "refuse_other_kind"]
