@@ -286,8 +286,6 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
         return 0
     summary = report.finish(out, cfg, problem, state["history"], robot, figure=args.no_evaluate)
     print(json.dumps(summary["best"], indent=1))
-    if summary.get("warning"):
-        print(summary["warning"], file=sys.stderr)
     if not args.no_evaluate:
         from tune import evaluate as EV
 
@@ -302,8 +300,13 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
         else:
             print(f"trained and evaluated in MuJoCo's C engine; `python -m tune.evaluate {out}` adds the paper's "
                   f"scenario in MJX beside it")
-        if summary.get("warning"):
-            print(summary["warning"], file=sys.stderr)  # again as the last line, after the tables
+    from tune import html_report
+    from twmm_jax import provenance
+
+    (out / html_report.PROVENANCE).write_text(json.dumps(provenance.record(), indent=1))
+    print(f"wrote {html_report.write(out)}", file=sys.stderr)
+    if summary.get("warning"):
+        print(summary["warning"], file=sys.stderr)  # again as the last line, after the tables
     return 0
 
 

@@ -1,5 +1,9 @@
 """A finished run's outputs: best_params.json (tuned beside Table IV's and the working paper
-gains), the loss curves, and paper-vs-tuned time series on the paper's scenario."""
+gains), the loss curves, and paper-vs-tuned time series on the paper's scenario; and
+`python -m tune.report DIR`, which writes DIR/report.html (tune/html_report.py).
+
+    python -m tune.report DIR        # DIR/report.html: one self-contained page of the run
+"""
 from __future__ import annotations
 
 import json
@@ -145,3 +149,28 @@ def plot_paper_vs_tuned(runs: dict[str, Any], path: pathlib.Path) -> pathlib.Pat
 
 
 __all__ = ["BEST", "best_row", "finish", "load_best", "loss_curves", "paper_vs_tuned", "plot_paper_vs_tuned", "tuned_params"]
+
+
+def main(argv=None) -> int:
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m tune.report",
+                                 description="Write DIR/report.html: a finished tuning run on one self-contained page.")
+    ap.add_argument("dir", help="a finished tune.optimize run directory")
+    args = ap.parse_args(argv)
+    from tune import html_report
+
+    try:
+        path = html_report.write(args.dir)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
