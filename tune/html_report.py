@@ -22,7 +22,7 @@ _STYLE = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em au
 h1{font-size:1.6em}h2{font-size:1.25em;border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:2em}
 table{border-collapse:collapse;font-size:.85em;margin:.5em 0}th,td{border:1px solid #ddd;padding:.2em .5em;text-align:right}
 th{background:#f3f3f3}td:first-child,th:first-child{text-align:left}pre{background:#f7f7f7;padding:.8em;overflow:auto;font-size:.85em}
-img{max-width:100%}.warn{color:#a00;font-weight:bold}.figs{display:flex;flex-wrap:wrap;gap:1em}.figs img{max-width:520px}"""
+img{max-width:100%}.warn{color:#a00;font-weight:bold}.figs{display:flex;flex-wrap:wrap;gap:1em}.figs img{max-width:520px}.wide{overflow-x:auto}"""
 
 
 def _embed(path: pathlib.Path) -> str | None:
@@ -35,7 +35,8 @@ def _embed(path: pathlib.Path) -> str | None:
 
 
 def _table(df, digits: int = 4) -> str:
-    return df.to_html(index=False, float_format=lambda v: f"{v:.{digits}g}", border=0, na_rep="-")
+    table = df.to_html(index=False, float_format=lambda v: f"{v:.{digits}g}", border=0, na_rep="-")
+    return f'<div class="wide">{table}</div>'  # a wide table scrolls within the page
 
 
 def progress(history) -> Any:
