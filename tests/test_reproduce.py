@@ -30,6 +30,12 @@ def test_reproduce_cli_writes_outputs(tmp_path):
     gif = Image.open(out / "animation.gif")
     assert gif.n_frames >= 20  # one frame per 50 ms of the 1 s run, or finer
     assert gif.info["duration"] <= 50  # the GIF's frame interval in ms of simulated time (not a speed)
+    # MuJoCo's own renderer where an OpenGL backend works, else one line that says why not
+    if (out / "render.gif").exists():
+        render = Image.open(out / "render.gif")
+        assert render.size == (320, 240) and render.n_frames == 10  # a frame every 0.1 s of the 1 s run
+    else:
+        assert "no MuJoCo render: its renderer has no OpenGL backend here" in r.stdout
 
 
 def test_reproduce_cli_unknown_scenario_is_a_one_line_error(tmp_path):

@@ -1,7 +1,9 @@
 """python -m twmm_jax.reproduce --out DIR: the paper's simulation (Section IV) with its gains.
 
 Writes the five figures (Figs. 10-14) as PNG, an animation of the run (GIF: side and top views),
-a frame strip (PNG), the time series as Parquet, the metrics as JSON, and prints a short table.
+the run in MuJoCo's own renderer (render.gif, where an OpenGL backend works: MUJOCO_GL=egl or
+osmesa), a frame strip (PNG), the time series as Parquet, the metrics as JSON, and prints a short
+table.
 """
 from __future__ import annotations
 
@@ -119,42 +121,50 @@ def main(argv=None) -> int:
     written.append(plots.frame_strip(tr, robot, out / "frames.png", strip))
     if not args.no_animation:
         written.append(plots.animate(tr, robot, out / "animation.gif", title=f"{args.scenario}, {args.gains} gains"))
-    written.append(_mp4_note(robot, tr, out))
+    if not args.no_animation:
+        written.append(_render_note(robot, tr, out))
     print(f"wrote {', '.join(p.name for p in written if p is not None)} and {len(figs)} figures in {out}")
     return 0
 
 
-def _mp4_note(robot, tr, out: pathlib.Path):
-    """MuJoCo's own renderer as MP4 where an OpenGL backend and ffmpeg are available; else a note."""
-    import shutil
-
-    if shutil.which("ffmpeg") is None:
-        print("no MP4: ffmpeg is not installed (the GIF shows the same run)")
-        return None
+def _render_note(robot, tr, out: pathlib.Path):
+    """MuJoCo's own renderer as DIR/render.gif (a camera following the robot) where an OpenGL
+    backend works (MUJOCO_GL=egl or osmesa); else a one-line note and None."""
     try:
         import mujoco
 
-        renderer = mujoco.Renderer(robot.mj_model, 240, 320)
+        renderer = mujoco.Renderer(robot.mj_model, RENDER_SIZE[1], RENDER_SIZE[0])
     except Exception as e:  # no OpenGL context on this machine (MUJOCO_GL=egl or osmesa needs a driver)
-        print(f"no MP4: MuJoCo's renderer has no OpenGL backend here ({type(e).__name__}); the GIF shows the same run")
+        print(f"no MuJoCo render: its renderer has no OpenGL backend here ({type(e).__name__}: set MUJOCO_GL=egl or "
+              f"osmesa with its library installed); the schematic GIF shows the same run")
         return None
-    import subprocess
-
     import numpy as np
+    from PIL import Image
 
-    d = mujoco.MjData(robot.mj_model)
-    path = out / "render.mp4"
-    proc = subprocess.Popen(["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", "320x240",
-                             "-r", "20", "-i", "-", "-pix_fmt", "yuv420p", str(path)], stdin=subprocess.PIPE)
-    step = max(1, int(round(0.05 / float(tr.t[1] - tr.t[0]))))
-    for q in np.asarray(tr.qpos)[::step]:
-        d.qpos[:] = q
-        mujoco.mj_forward(robot.mj_model, d)
-        renderer.update_scene(d)
-        proc.stdin.write(renderer.render().tobytes())
-    proc.stdin.close()
-    proc.wait()
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    cam.trackbodyid = m.body("link0").id  # the body between the wheels
+    cam.distance, cam.elevation, cam.azimuth = 2.2, -15.0, 135.0
+    rows = np.asarray(tr.qpos)
+    dt = float(tr.t[1] - tr.t[0])
+    step = max(1, int(round(RENDER_EVERY / dt)), -(-len(rows) // RENDER_MAX_FRAMES))
+    frames = []
+    with renderer:
+        for q in rows[::step]:
+            d.qpos[:] = q
+            mujoco.mj_forward(m, d)
+            renderer.update_scene(d, camera=cam)
+            frames.append(Image.fromarray(renderer.render()))
+    path = out / "render.gif"
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 * step * dt)), loop=0)
     return path
+
+
+RENDER_SIZE = (320, 240)  # px, width x height
+RENDER_EVERY = 0.1  # s of simulated time between frames (at least; RENDER_MAX_FRAMES caps a long run)
+RENDER_MAX_FRAMES = 250
 
 
 if __name__ == "__main__":
