@@ -37,6 +37,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    interrupted, restore = _watch_sigint()
     try:
         if args.command == "summarize":
             from sweeps import summarize as SU
@@ -44,11 +45,40 @@ def main(argv=None) -> int:
             print(SU.report(SU.summarize(args.dir, top=args.top)))
             return 0
         return _run(args)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as e:
+        # a Ctrl-C that reached a callback inside XLA or a Parquet write comes back wrapped in that
+        # library's own error: it is still an interrupt (every part on disk is whole)
+        if interrupted():
+            print(f"interrupted ({type(e).__name__}); every part written is whole: continue with --resume",
+                  file=sys.stderr)
+            return 130
+        if isinstance(e, ValueError):
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        raise
+    finally:
+        restore()
+
+
+def _watch_sigint():
+    """Record a SIGINT (then raise KeyboardInterrupt as Python does): (was there one?, restore the
+    handler there was before)."""
+    import signal
+    import threading
+
+    seen = []
+    if threading.current_thread() is not threading.main_thread():
+        return (lambda: False), (lambda: None)  # signals are only delivered to the main thread
+    previous = signal.getsignal(signal.SIGINT)
+
+    def handler(signum, frame):
+        seen.append(signum)
+        signal.default_int_handler(signum, frame)
+
+    signal.signal(signal.SIGINT, handler)
+    return (lambda: bool(seen)), (lambda: signal.signal(signal.SIGINT, previous))
 
 
 def _run(args) -> int:
