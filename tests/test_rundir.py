@@ -124,3 +124,27 @@ def test_each_cli_refuses_a_non_empty_directory_that_is_no_run(tmp_path, capsys)
     (died / "part-00000.parquet").write_bytes(b"")
     rundir.refuse_foreign(died, "sweep")
     rundir.refuse_foreign(tmp_path / "absent", "sweep")
+
+
+def test_two_sweeps_on_one_directory_write_every_row_once(tmp_path):
+    """Two real `sweeps run` processes on one directory (the second a --resume, started while the
+    first runs): the second is refused with a one-line error naming the first, and the first writes
+    its 48 rows, each once."""
+    from sweeps import dataset
+
+    out = tmp_path / "sweep"
+    args = [sys.executable, "-m", "sweeps", "run", "--out", str(out), "--rows", "48", "--horizon", "0.1",
+            "--chunk-size", "8", "--engine", "c", "--no-progress"]
+    first = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not (out / rundir.LOCK).exists():  # the first holds the directory
+        assert first.poll() is None, first.communicate()
+        assert time.time() - t0 < 300, "the first sweep never took its directory"  # a hang guard
+        time.sleep(0.05)
+    second = subprocess.run(args + ["--resume"], capture_output=True, text=True, timeout=300)
+    _, err = first.communicate(timeout=600)
+    assert first.returncode == 0, err
+    errors = [line for line in second.stderr.splitlines() if line.startswith("error:")]
+    assert second.returncode == 2 and len(errors) == 1 and f"in use by process {first.pid}" in errors[0]
+    df = dataset.read(out)
+    assert sorted(df["row"]) == list(range(48))  # each once

@@ -31,11 +31,14 @@ def _parse(argv):
     ap.add_argument("--decimation", type=int, default=10, help="keep one sample every N steps (default 10)")
     ap.add_argument("--horizon", type=float, default=None, help="simulate only the first SECONDS (default: all)")
     ap.add_argument("--precision", default="float64", choices=("float32", "float64"))
-    ap.add_argument("--no-animation", action="store_true", help="skip the GIF (it takes about a minute)")
+    ap.add_argument("--no-animation", action="store_true", help="skip the GIFs (they take about a minute)")
     return ap.parse_args(argv)
 
 
 MIN_ROWS = 10  # trace rows a run must keep for its figures and metrics
+RENDER_SIZE = (320, 240)  # px, width x height of MuJoCo's render
+RENDER_EVERY = 0.1  # s of simulated time between its frames (at least; RENDER_MAX_FRAMES caps a long run)
+RENDER_MAX_FRAMES = 250
 
 
 def main(argv=None) -> int:
@@ -121,7 +124,6 @@ def main(argv=None) -> int:
     written.append(plots.frame_strip(tr, robot, out / "frames.png", strip))
     if not args.no_animation:
         written.append(plots.animate(tr, robot, out / "animation.gif", title=f"{args.scenario}, {args.gains} gains"))
-    if not args.no_animation:
         written.append(_render_note(robot, tr, out))
     print(f"wrote {', '.join(p.name for p in written if p is not None)} and {len(figs)} figures in {out}")
     return 0
@@ -160,11 +162,6 @@ def _render_note(robot, tr, out: pathlib.Path):
     path = out / "render.gif"
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(round(1000 * step * dt)), loop=0)
     return path
-
-
-RENDER_SIZE = (320, 240)  # px, width x height
-RENDER_EVERY = 0.1  # s of simulated time between frames (at least; RENDER_MAX_FRAMES caps a long run)
-RENDER_MAX_FRAMES = 250
 
 
 if __name__ == "__main__":
