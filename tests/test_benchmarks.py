@@ -65,3 +65,31 @@ def test_determinism_runs_at_a_tiny_size_and_the_cpu_repeats_bit_for_bit(tmp_pat
                              "--out", str(out)]) == 0
     rows = json.loads(out.read_text())
     assert len(rows) == 1 and rows[0]["rows_differing"] == 0 and rows[0]["max_abs_diff"] == 0.0
+
+
+def test_step_profile_counts_the_kernels_of_each_non_fusion_computation():
+    """benchmarks.step_profile's HLO reading, on a module shaped as XLA prints one (a fusion body,
+    a loop body whose header carries /*index=N*/ comments, the entry)."""
+    from benchmarks.step_profile import kernels_per_computation
+
+    text = """HloModule m
+%fused_computation (p: f32[8]) -> f32[8] {
+  %p = f32[8]{0} parameter(0)
+  ROOT %s = f32[8]{0} sine(%p)
+}
+%region_0.2 (arg: (s32[], f32[8], f32[8], f32[8], f32[8], /*index=5*/f32[8])) -> (s32[], f32[8]) {
+  %arg = (s32[], f32[8]) parameter(0)
+  %gte = f32[8]{0} get-tuple-element(%arg), index=1
+  %f1 = f32[8]{0} fusion(%gte), kind=kLoop, calls=%fused_computation
+  %f2 = f32[8]{0} fusion(%f1), kind=kLoop, calls=%fused_computation
+  %c = f32[8]{0} copy(%f2)
+  ROOT %t = (s32[], f32[8]) tuple(%gte, %c)
+}
+ENTRY %main.5 (x: f32[8]) -> f32[8] {
+  %x = f32[8]{0} parameter(0)
+  %w = (s32[], f32[8]) while(%x), condition=%cond, body=%region_0.2
+  ROOT %r = f32[8]{0} get-tuple-element(%w), index=1
+}
+"""
+    per = kernels_per_computation(text)
+    assert per == {"region_0.2": {"fusion": 2, "copy": 1}, "main.5": {"while": 1}}
