@@ -179,6 +179,35 @@ def closed_loop(robot: rb.Robot, eng: E.Engine, *, controller: ctl.Controller | 
     return ClosedLoop(start, act, settle)
 
 
+def run_segments(loop: ClosedLoop, eng: E.Engine, params: Params, sc: human.Scenario, const: LoopConstants,
+                 carry: _Carry, n_segments: int, decimation: int, *, checkpoint: bool = False,
+                 truncate_every: int | None = None) -> tuple[_Carry, Trace]:
+    """The closed loop from `carry` for n_segments segments of `decimation` steps, as one lax.scan:
+    (the carry after them, a Trace of one row a segment). make_rollout runs it from the start;
+    twmm_jax.windows from the states a forward rollout reached (checkpoint, truncate_every: as
+    make_rollout's)."""
+    model = eng.model_for(sc)
+
+    def one_step(c: _Carry, _):
+        act = loop.act(params, sc, const, c)
+        return loop.settle(sc, const, c, act, eng.step(model, c.phys, act.torques, act.wrench, ~c.fallen))
+
+    def segment(c: _Carry):
+        c, rows = jax.lax.scan(one_step, c, None, length=decimation)
+        return c, jax.tree.map(lambda r: r[-1], rows)
+
+    if checkpoint:
+        segment = jax.checkpoint(segment)
+
+    def chunk(c: _Carry, index):
+        if truncate_every is not None:
+            cut = (index % truncate_every == 0) & (index > 0)
+            c = jax.tree.map(lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), c)
+        return segment(c)
+
+    return jax.lax.scan(chunk, carry, jnp.arange(n_segments))
+
+
 def make_rollout(
     robot: rb.Robot, n_steps: int, decimation: int = DECIMATION, *, engine: str | E.Engine = "mjx",
     fall_pitch: float = FALL_PITCH, controller: ctl.Controller | None = None, checkpoint: bool = False,
@@ -211,30 +240,12 @@ def make_rollout(
     def rollout(params: Params, sc: human.Scenario, state0: Any = None) -> Trace:
         """Closed-loop rollout from state0 (default: at rest, balanced with the scenario's object)."""
         carry, const = loop.start(params, sc, state0)
-        model = eng.model_for(sc)
-
-        def one_step(c: _Carry, _):
-            act = loop.act(params, sc, const, c)
-            return loop.settle(sc, const, c, act, eng.step(model, c.phys, act.torques, act.wrench, ~c.fallen))
-
-        def segment(c: _Carry):
-            c, rows = jax.lax.scan(one_step, c, None, length=decimation)
-            return c, jax.tree.map(lambda r: r[-1], rows)
-
-        if checkpoint:
-            segment = jax.checkpoint(segment)
-
-        def chunk(c: _Carry, index):
-            if truncate_every is not None:
-                cut = (index % truncate_every == 0) & (index > 0)
-                c = jax.tree.map(lambda a: jnp.where(cut, jax.lax.stop_gradient(a), a), c)
-            return segment(c)
-
-        _, trace = jax.lax.scan(chunk, carry, jnp.arange(n_steps // decimation))
+        _, trace = run_segments(loop, eng, params, sc, const, carry, n_steps // decimation, decimation,
+                                checkpoint=checkpoint, truncate_every=truncate_every)
         return trace
 
     rollout.engine = eng
     return rollout
 
 
-__all__ = ["Action", "ClosedLoop", "DECIMATION", "FALL_PITCH", "LoopConstants", "Trace", "closed_loop", "make_rollout", "n_steps_for", "rest_qpos", "to_robot_frame"]
+__all__ = ["Action", "ClosedLoop", "DECIMATION", "FALL_PITCH", "LoopConstants", "Trace", "closed_loop", "make_rollout", "n_steps_for", "rest_qpos", "run_segments", "to_robot_frame"]

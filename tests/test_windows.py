@@ -1,0 +1,131 @@
+"""twmm_jax.windows: the whole task's gradient in parallel windows (MJX, float64).
+
+Fast tier, one compiled program (the tuner's own problem on the short task, in 4 windows): the
+windows' rows put back in order give the C engine's loss of the whole task; a partner that
+diverges has its windows dropped and counted, and the rest's gradient is what it is without it.
+Second tier: the sequential programs it must equal on a tiny task: one window as long as the task
+is grad.make_gradient's full gradient; windows of k rows are truncated backpropagation
+(sim.make_rollout's truncate_every = k)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import SHORT_STEPS, short_scenario, tuner_config, tuner_set
+from twmm_jax import cost
+from twmm_jax import grad as G
+from twmm_jax import scenarios as S
+from twmm_jax import windows as W
+from twmm_jax.control import controller as ctl
+from twmm_jax.control import params as P
+
+SHORT_WINDOW = SHORT_STEPS // 4  # 4 windows of 10 trace rows
+
+
+def test_windows_cover_the_task():
+    assert W.n_windows_for(90, 30) == 3 and W.n_windows_for(100, 30) == 4 and W.n_windows_for(90, 90) == 1
+
+
+def test_bad_window_lengths_are_refused(robot):
+    with pytest.raises(ValueError, match="window_steps"):
+        W.make(robot, 90, 25, ("wheel_kp",))
+    with pytest.raises(ValueError, match="n_steps"):
+        W.make(robot, 95, 30, ("wheel_kp",))
+    with pytest.raises(ValueError, match="unknown tunable parameter .wheel_kq."):
+        W.make(robot, 90, 30, ("wheel_kq",))
+
+
+@pytest.fixture(scope="module")
+def tuner_windows(robot, tuner_problem):
+    """The tuner's loss (its weights, controller design and coordinates z) in SHORT_WINDOW windows,
+    jitted: run(scenarios, reference) -> windows.Gradient at the tuner's start z0."""
+    from tune import problem as PR
+
+    cfg = tuner_config()
+    win = W.make(robot, SHORT_STEPS, SHORT_WINDOW, tuner_problem.names, weights=cost.LossWeights(**cfg["weights"]),
+                 design=ctl.Design(**cfg["controller"]), transform=lambda z: PR.to_theta(tuner_problem, z))
+    forward, gradient = jax.jit(win.forward), jax.jit(win.gradient)
+    z0 = jnp.asarray(tuner_problem.z0)
+
+    def run(scenarios, reference):
+        reference = jax.tree.map(jnp.asarray, reference)
+        return gradient(z0, tuner_problem.base, scenarios, forward(z0, tuner_problem.base, scenarios), reference)
+
+    run.n_windows = win.n_windows
+    return run
+
+
+def test_the_windows_rows_give_the_whole_tasks_loss(tuner_windows, tuner_problem):
+    """Put back in order, the windows' rows are the whole task's trace: the loss and metrics the C
+    engine's rollout of the task gives (the same closed loop; MJX and C agree to ~1e-12 in float64)."""
+    got = tuner_windows(tuner_problem.scenarios.scenarios, tuner_problem.reference)
+    want = tuner_problem.evaluate_batch(np.asarray(tuner_problem.z0)[None], tuner_problem.scenarios.scenarios,
+                                        tuner_problem.reference)
+    assert int(got.windows) == 2 * tuner_windows.n_windows and int(got.dropped) == 0 and bool(got.finite)
+    np.testing.assert_allclose(float(got.loss), float(want.loss[0]), rtol=1e-9)
+    for name in ("force_rms", "force_peak", "balance_rms", "v_ratio"):
+        np.testing.assert_allclose(float(getattr(got.evaluation.metrics, name)), float(getattr(want.metrics, name)[0]),
+                                   rtol=1e-9, err_msg=name)
+    assert np.all(np.isfinite(np.asarray(got.grad))) and np.linalg.norm(np.asarray(got.grad)) > 0
+
+
+def test_a_diverged_partners_windows_are_dropped_and_counted(tuner_windows, tuner_problem):
+    """A partner whose impedance is NaN diverges from its first pull: each of its windows is dropped
+    and counted, and the set's gradient is the healthy scenario's own (the mean over the scenarios
+    with a kept window)."""
+    good = short_scenario()
+    bad = good._replace(human_k=good.human_k.at[0].set(jnp.nan))
+    ref = jax.tree.map(lambda a: jnp.asarray(a)[:1].repeat(2, axis=0), tuner_problem.reference)
+    mixed = tuner_windows(S.stack([good, bad], ["good", "bad"]).scenarios, ref)
+    alone = tuner_windows(S.stack([good, good], ["good", "good"]).scenarios, ref)
+    assert bool(mixed.finite) and int(mixed.windows) == 2 * tuner_windows.n_windows
+    assert int(mixed.dropped) == tuner_windows.n_windows and int(alone.dropped) == 0
+    np.testing.assert_allclose(np.asarray(mixed.grad), np.asarray(alone.grad), rtol=1e-12)
+    assert float(mixed.evaluation.metrics.fell) == 1.0
+
+
+# --- second tier: against the sequential programs, on a tiny task ------------------------------
+
+N_STEPS = 90  # 9 trace rows; the human pulls from 0.05 s
+WINDOW = 30  # 3 windows of 3 rows
+NAMES = ("wheel_kp", "imp_d", "v_a")
+
+
+@pytest.fixture(scope="module")
+def tiny_windows(robot):
+    """The windowed program at WINDOW and at the whole task, jitted: (forward, gradient, n_windows) each."""
+    out = {}
+    for steps in (WINDOW, N_STEPS):
+        win = W.make(robot, N_STEPS, steps, NAMES)
+        out[steps] = (jax.jit(win.forward), jax.jit(win.gradient), win.n_windows)
+    return out
+
+
+def _tiny_gradient(windows, window, base, scenarios):
+    forward, gradient, _ = windows[window]
+    theta = G.values_of(base, NAMES)
+    return gradient(theta, base, scenarios, forward(theta, base, scenarios))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("window, truncate_every", [(N_STEPS, None), (WINDOW, WINDOW // 10)])
+def test_windowed_gradient_equals_the_sequential_one(robot, tiny_windows, window, truncate_every):
+    """W = the task: the full gradient; W = 3 rows: truncate_every = 3, differentiated in sequence."""
+    base = P.as_arrays(P.PAPER)
+    scenarios = tuner_set().scenarios
+    got = _tiny_gradient(tiny_windows, window, base, scenarios)
+    loss = G.make_loss(robot, N_STEPS, NAMES, truncate_every=truncate_every)
+    want = jax.jit(G.make_gradient(loss, "reverse"))(G.values_of(base, NAMES), base, scenarios)
+    assert int(got.windows) == 2 * tiny_windows[window][2] and int(got.dropped) == 0 and bool(got.finite)
+    np.testing.assert_allclose(float(got.loss), float(want.loss), rtol=1e-12)
+    assert np.all(np.asarray(want.grad) != 0)
+    np.testing.assert_allclose(np.asarray(got.grad), np.asarray(want.grad), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_truncation_changes_the_gradient(tiny_windows):
+    """The two window lengths give different gradients (the test above compares two different things)."""
+    base = P.as_arrays(P.PAPER)
+    scenarios = tuner_set().scenarios
+    grads = [np.asarray(_tiny_gradient(tiny_windows, w, base, scenarios).grad) for w in (WINDOW, N_STEPS)]
+    assert not np.allclose(grads[0], grads[1], rtol=1e-6)

@@ -1,0 +1,156 @@
+"""The whole task's gradient in parallel windows: the scenario cut into windows of W steps, each
+differentiated from the state the forward rollout of the same parameters reached at its start
+(the gradient stopped there), all windows in one vmapped program, and the whole task's loss taken
+on the windows' rows put back in order. The sequential depth of the reverse pass is W, not the
+scenario.
+
+    win = windows.make(robot, n_steps, window_steps, names)           # MJX, the tuner's loss
+    starts = jax.jit(win.forward)(theta, base, scenarios)             # the forward: each window's start state
+    g = jax.jit(win.gradient)(theta, base, scenarios, starts)         # windows.Gradient over the stacked set
+
+With one window as long as the task this is grad.make_gradient's full gradient; with windows of
+k trace rows it is the gradient of sim.make_rollout(..., truncate_every=k) (truncated
+backpropagation), computed window by window in parallel instead of in one sequence
+(tests/test_windows.py checks both). A window in which the robot fell (or that starts fallen), or
+whose gradient is not finite, is dropped from the sum and counted (Gradient.dropped): a fall
+freezes the state, and the gradient through it says nothing about the gains.
+
+The forward is the gradient method's own (MJX, `forward`); any rollout that reached the same
+states serves (`starts` is a stacked sim carry, one per window).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from twmm_jax import batch as B
+from twmm_jax import cost, human, sim
+from twmm_jax import engine as E
+from twmm_jax import grad as G
+from twmm_jax import robot as rb
+from twmm_jax.control import controller as ctl
+from twmm_jax.control import params as P
+
+
+class Gradient(NamedTuple):
+    """The windowed gradient of the loss over a scenario set, with respect to the differentiated vector."""
+
+    loss: jax.Array  # mean over the scenarios of the whole task's loss (on the windows' rows)
+    grad: jax.Array  # (n,) mean over the scenarios of the sum of their kept windows' gradients
+    finite: jax.Array  # bool: at least one window was kept (grad is then finite)
+    windows: jax.Array  # int: windows differentiated (scenarios x windows)
+    dropped: jax.Array  # int: windows left out: fallen in or before them, or a non-finite gradient
+    evaluation: B.Evaluation  # aggregated over the set (batch.aggregate)
+
+
+class Windowed(NamedTuple):
+    """forward(x, base, scenarios) -> starts; gradient(x, base, scenarios, starts, reference=None) -> Gradient.
+    x is the differentiated vector (theta, or the tuner's coordinates through `transform`)."""
+
+    forward: Callable[..., Any]
+    gradient: Callable[..., Gradient]
+    n_windows: int
+    window_steps: int
+
+
+def n_windows_for(n_steps: int, window_steps: int) -> int:
+    """Windows covering n_steps (the last one may run past the task's end: its extra rows are not used)."""
+    return -(-n_steps // window_steps)
+
+
+def make(
+    robot: rb.Robot, n_steps: int, window_steps: int, names: Sequence[str], *, decimation: int = sim.DECIMATION,
+    weights: cost.LossWeights = cost.LossWeights(), design: ctl.Design = ctl.Design(), fall_pitch: float = sim.FALL_PITCH,
+    transform: Callable[[jax.Array], jax.Array] | None = None, checkpoint: bool = True, engine: str | E.Engine = "mjx",
+) -> Windowed:
+    """The windowed gradient of the loss of n_steps (a multiple of decimation) in windows of
+    window_steps (a multiple of decimation; a window >= n_steps: the full gradient).
+
+    transform: maps the differentiated vector to the tuned parameters' values (default: identity;
+    the tuner passes its coordinates' map). checkpoint: rematerialise each trace row's segment in
+    the reverse pass (memory per row, not per step), as grad.make_loss."""
+    names = G.check_tunable(names)
+    if n_steps <= 0 or n_steps % decimation:
+        raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
+    if window_steps <= 0 or window_steps % decimation:
+        raise ValueError(f"window_steps ({window_steps}) must be a positive multiple of decimation ({decimation})")
+    window_steps = min(window_steps, n_steps)
+    n_windows = n_windows_for(n_steps, window_steps)
+    segments = window_steps // decimation  # trace rows a window
+    n_rows = n_steps // decimation
+    eng = engine if isinstance(engine, E.Engine) else E.make(robot, engine)
+    loop = sim.closed_loop(robot, eng, controller=ctl.make(robot, design), fall_pitch=fall_pitch)
+    to_theta = transform or (lambda x: x)
+    dt = robot.dt * decimation
+    valid = (jnp.arange(n_windows)[:, None] * segments + jnp.arange(segments)[None, :]) < n_rows  # (windows, rows)
+
+    def params_of(x, base):
+        return G.with_values(base, names, to_theta(x))
+
+    def forward_one(x, base, sc):
+        params = params_of(x, base)
+        carry, const = loop.start(params, sc)
+
+        def window(c, _):
+            c_next, _ = sim.run_segments(loop, eng, params, sc, const, c, segments, decimation)
+            return c_next, c
+
+        _, starts = jax.lax.scan(window, carry, None, length=n_windows)
+        return jax.lax.stop_gradient(starts)
+
+    def window_rows(x, base, sc, start, index):
+        """One window's trace rows from its start state (window 0: from the rest, with the
+        gradient through the controller's initial state; the others: gradient stopped)."""
+        params = params_of(x, base)
+        fresh, const = loop.start(params, sc)
+        carry = jax.tree.map(lambda f, s: jnp.where(index == 0, f, jax.lax.stop_gradient(s)), fresh, start)
+        _, rows = sim.run_segments(loop, eng, params, sc, const, carry, segments, decimation, checkpoint=checkpoint)
+        return _split(rows)
+
+    def one(x, base, sc, starts, reference):
+        xs = jnp.broadcast_to(x, (n_windows,) + x.shape)  # a copy a window: its own gradient
+        run = jax.vmap(window_rows, in_axes=(0, None, None, 0, 0))
+        floats, pullback, flags = jax.vjp(lambda xs: run(xs, base, sc, starts, jnp.arange(n_windows)), xs, has_aux=True)
+
+        def loss_of(floats):
+            ev = B.evaluation_of(_trace(floats, flags, n_rows), dt, weights, reference)
+            return ev.loss, ev
+
+        (value, ev), cotangent = jax.value_and_grad(loss_of, has_aux=True)(floats)
+        (grads,) = pullback(cotangent)  # (windows, n)
+        fell = jnp.any(flags["fallen"] & valid, axis=1)
+        keep = jnp.all(jnp.isfinite(grads), axis=1) & ~fell
+        grad = jnp.sum(jnp.where(keep[:, None], grads, 0.0), axis=0)
+        return value, grad, jnp.sum(keep), ev
+
+    def forward(x, base, scenarios):
+        """The start state of every window of every scenario (stacked: scenarios x windows)."""
+        return jax.vmap(forward_one, in_axes=(None, None, 0))(x, base, scenarios)
+
+    def gradient(x, base, scenarios, starts, reference=None) -> Gradient:
+        values, grads, kept, evs = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(x, base, scenarios, starts, reference)
+        ok = kept > 0
+        g = jnp.sum(jnp.where(ok[:, None], grads, 0.0), axis=0) / jnp.maximum(jnp.sum(ok), 1)
+        total = kept.shape[0] * n_windows
+        return Gradient(loss=jnp.mean(values), grad=g, finite=jnp.any(ok), windows=jnp.asarray(total),
+                        dropped=total - jnp.sum(kept), evaluation=B.aggregate(evs))
+
+    return Windowed(forward, gradient, n_windows, window_steps)
+
+
+def _split(rows: sim.Trace) -> tuple[dict, dict]:
+    """A Trace's floating fields (differentiated) and the rest (the fall flags)."""
+    d = rows._asdict()
+    floats = {k: v for k, v in d.items() if jnp.issubdtype(v.dtype, jnp.floating)}
+    return floats, {k: v for k, v in d.items() if k not in floats}
+
+
+def _trace(floats: dict, flags: dict, n_rows: int) -> sim.Trace:
+    """The windows' rows (windows, rows a window, ...) put back in order: one Trace of n_rows."""
+    flat = {k: v.reshape((-1,) + v.shape[2:])[:n_rows] for k, v in {**floats, **flags}.items()}
+    return sim.Trace(**flat)
+
+
+__all__ = ["Gradient", "Windowed", "make", "n_windows_for"]
