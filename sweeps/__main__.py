@@ -118,6 +118,7 @@ def _run(args) -> int:
     if args.chunk_size is not None and args.chunk_size < 1:
         raise ValueError(f"--chunk-size must be a positive number of rows, got {args.chunk_size}")
     chunk = args.chunk_size or (4096 if engine == "mjx" else 256)
+    R.check_directory(args.out)  # before the header: a refused sweep prints its error alone
     print(f"sweep of {SP.n_rows(space)} rows ({space.design}) over {', '.join(a.name for a in space.axes)} "
           f"on {jax.default_backend()} with the {engine} engine; chunks of {chunk}", file=sys.stderr)
     summary = R.run(space, args.out, chunk_size=chunk, devices=args.devices, resume=args.resume,

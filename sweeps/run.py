@@ -30,6 +30,14 @@ def status_of(fell: np.ndarray, diverged: np.ndarray, finite: np.ndarray) -> np.
     return np.where(diverged | ~finite, "diverged", np.where(fell, "fell", "ok"))
 
 
+def check_directory(out: str | pathlib.Path) -> None:
+    """Refuse (ValueError) a directory that holds a run of the other kind, or files that are no sweep."""
+    from twmm_jax import rundir
+
+    rundir.refuse_other_kind(pathlib.Path(out), "sweep")
+    rundir.refuse_foreign(pathlib.Path(out), "sweep")
+
+
 def run(space: SP.Space, out: str | pathlib.Path, *, chunk_size: int = 1024, devices: int | None = None,
         resume: bool = False, precision: str = "float32", progress: bool = True, engine: str = "mjx") -> dict[str, Any]:
     """Evaluate every row of `space` not yet in `out`; returns a summary (rows written, time, rate).
@@ -42,8 +50,7 @@ def run(space: SP.Space, out: str | pathlib.Path, *, chunk_size: int = 1024, dev
     man = manifest(space, precision, engine)
     from twmm_jax import rundir
 
-    rundir.refuse_other_kind(out, "sweep")
-    rundir.refuse_foreign(out, "sweep")
+    check_directory(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -53,7 +53,7 @@ def test_a_run_of_too_few_trace_rows_is_a_one_line_error(tmp_path, argv, rows):
     assert r.returncode == 2
     err = [line for line in r.stderr.splitlines() if "warp" not in line]
     assert len(err) == 1 and f"gives {rows} trace row(s)" in err[0] and "at least 10" in err[0]
-    assert not list((tmp_path / "o").glob("*"))  # nothing simulated, nothing written
+    assert not (tmp_path / "o").exists()  # nothing simulated, nothing written, not even the directory
 
 
 def test_paper_table_markdown():

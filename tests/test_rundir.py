@@ -114,8 +114,9 @@ def test_each_cli_refuses_a_non_empty_directory_that_is_no_run(tmp_path, capsys)
     (other / "chapter1.tex").write_text("")
     assert O.main(["--out", str(other)]) == 2
     assert sweeps_cli.main(["run", "--out", str(other), "--rows", "4", "--engine", "c"]) == 2
-    errors = _errors(capsys)
-    assert len(errors) == 2 and all("is not empty (chapter1.tex) and holds no" in e for e in errors)
+    printed = [line for line in capsys.readouterr().err.splitlines() if line.strip() and "warp" not in line]
+    assert len(printed) == 2 and all(e.startswith("error:") and "is not empty (chapter1.tex) and holds no" in e
+                                     for e in printed)  # each error alone, no sweep header before it
     assert sorted(p.name for p in other.iterdir()) == ["chapter1.tex"]
     died = tmp_path / "died"
     died.mkdir()

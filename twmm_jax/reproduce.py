@@ -52,11 +52,6 @@ def main(argv=None) -> int:
             raise ValueError(f"--decimation must be positive, got {args.decimation}")
         if args.horizon is not None and not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon:g}")
-        out = pathlib.Path(args.out)
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise ValueError(f"cannot write to {out}: {e.strerror}") from None
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -84,6 +79,12 @@ def main(argv=None) -> int:
     if rows < MIN_ROWS:  # the figures, the frame strip and the metrics need a trace, not a sample
         print(f"error: {seconds:g} s at --decimation {args.decimation} gives {rows} trace row(s) of {robot.dt * args.decimation:g} s; "
               f"at least {MIN_ROWS} are needed: lengthen --horizon or lower --decimation", file=sys.stderr)
+        return 2
+    out = pathlib.Path(args.out)  # made once every input is known to be good: a refused run writes nothing
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"error: cannot write to {out}: {e.strerror}", file=sys.stderr)
         return 2
     n = sim.n_steps_for(robot, seconds, args.decimation)
     print(f"scenario {args.scenario}: {n} steps of {robot.dt * 1e3:g} ms on the {engine} engine ({jax.default_backend()}, "
