@@ -5,7 +5,7 @@ import json
 import pandas as pd
 import pytest
 
-from benchmarks import c_loop_split, grad_check, throughput
+from benchmarks import c_loop_split, grad_check, throughput, windows
 
 
 @pytest.mark.slow
@@ -93,3 +93,16 @@ ENTRY %main.5 (x: f32[8]) -> f32[8] {
 """
     per = kernels_per_computation(text)
     assert per == {"region_0.2": {"fusion": 2, "copy": 1}, "main.5": {"while": 1}}
+
+
+@pytest.mark.slow
+def test_windows_runs_at_a_tiny_size_and_its_whole_window_is_the_differences(tmp_path):
+    """Both stages on 0.1 s of a drawn partner: a window as long as the task is the full gradient,
+    so its cosine with central differences of the C engine's loss is 1; the half windows' is less."""
+    grads, table = tmp_path / "g.json", tmp_path / "t.json"
+    assert windows.main(["grads", "--scenario", "1", "--horizon", "0.1", "--windows", "0.05,0", "--out", str(grads)]) == 0
+    assert windows.main(["table", str(grads), "--out", str(table)]) == 0
+    rows = json.loads(table.read_text())
+    assert [(r["point"], r["n_windows"]) for r in rows] == [("paper", 2), ("paper", 1), ("tuned", 2), ("tuned", 1)]
+    assert all(r["cosine"] > 0.999 for r in rows if r["n_windows"] == 1)
+    assert all(r["dropped"] == 0 and r["descent"] < 0 for r in rows)
