@@ -1,11 +1,12 @@
 """twmm_jax.windows: the whole task's gradient in parallel windows (MJX, float64).
 
-Fast tier, one compiled program (the tuner's own problem on the short task, in 4 windows): the
-windows' rows put back in order give the C engine's loss of the whole task; a partner that
-diverges has its windows dropped and counted, and the rest's gradient is what it is without it.
-Second tier: the sequential programs it must equal on a tiny task: one window as long as the task
-is grad.make_gradient's full gradient; windows of k rows are truncated backpropagation
-(sim.make_rollout's truncate_every = k)."""
+Fast tier (the forward alone: its gradient compiles for minutes on this CPU): each window starts
+from the state the C engine's rollout of the whole task reaches there. Second tier: at the tuner's
+own problem on the short task in 4 windows, the windows' rows put back in order give the C engine's
+loss of the whole task, and a partner that diverges has its windows dropped and counted, the rest's
+gradient what it is without it; and against the sequential programs on a tiny task: one window as
+long as the task is grad.make_gradient's full gradient, windows of k rows are truncated
+backpropagation (sim.make_rollout's truncate_every = k)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -35,6 +36,25 @@ def test_bad_window_lengths_are_refused(robot):
         W.make(robot, 90, 30, ("wheel_kq",))
 
 
+def test_each_window_starts_where_the_whole_tasks_rollout_is(robot, tuner_problem, c_rollout):
+    """The forward's start of window k is the state after k windows of the C engine's rollout of the
+    whole task (the same closed loop; MJX and C agree to ~1e-12 in float64)."""
+    from tune import problem as PR
+
+    win = W.make(robot, SHORT_STEPS, SHORT_WINDOW, tuner_problem.names,
+                 transform=lambda z: PR.to_theta(tuner_problem, z))
+    z0 = jnp.asarray(tuner_problem.z0)
+    starts = jax.jit(win.forward)(z0, tuner_problem.base, tuner_problem.scenarios.scenarios)
+    params = G.with_values(tuner_problem.base, tuner_problem.names, PR.to_theta(tuner_problem, z0))
+    rows = SHORT_WINDOW // 10
+    for s in range(2):
+        trace = c_rollout(params, jax.tree.map(lambda a: a[s], tuner_problem.scenarios.scenarios))
+        got = np.asarray(starts.phys.qpos[s])  # (windows, nq)
+        assert got.shape[0] == win.n_windows == 4
+        np.testing.assert_allclose(got[1:], np.asarray(trace.qpos)[rows - 1:-1:rows], atol=1e-9)
+        assert not np.asarray(starts.fallen[s]).any()
+
+
 @pytest.fixture(scope="module")
 def tuner_windows(robot, tuner_problem):
     """The tuner's loss (its weights, controller design and coordinates z) in SHORT_WINDOW windows,
@@ -55,6 +75,7 @@ def tuner_windows(robot, tuner_problem):
     return run
 
 
+@pytest.mark.slow
 def test_the_windows_rows_give_the_whole_tasks_loss(tuner_windows, tuner_problem):
     """Put back in order, the windows' rows are the whole task's trace: the loss and metrics the C
     engine's rollout of the task gives (the same closed loop; MJX and C agree to ~1e-12 in float64)."""
@@ -69,6 +90,7 @@ def test_the_windows_rows_give_the_whole_tasks_loss(tuner_windows, tuner_problem
     assert np.all(np.isfinite(np.asarray(got.grad))) and np.linalg.norm(np.asarray(got.grad)) > 0
 
 
+@pytest.mark.slow
 def test_a_diverged_partners_windows_are_dropped_and_counted(tuner_windows, tuner_problem):
     """A partner whose impedance is NaN diverges from its first pull: each of its windows is dropped
     and counted, and the set's gradient is the healthy scenario's own (the mean over the scenarios
@@ -80,11 +102,13 @@ def test_a_diverged_partners_windows_are_dropped_and_counted(tuner_windows, tune
     alone = tuner_windows(S.stack([good, good], ["good", "good"]).scenarios, ref)
     assert bool(mixed.finite) and int(mixed.windows) == 2 * tuner_windows.n_windows
     assert int(mixed.dropped) == tuner_windows.n_windows and int(alone.dropped) == 0
+    assert np.asarray(mixed.window_fell)[1].all() and not np.asarray(mixed.window_fell)[0].any()
+    assert np.all(np.isfinite(np.asarray(mixed.window_norms)[0]))
     np.testing.assert_allclose(np.asarray(mixed.grad), np.asarray(alone.grad), rtol=1e-12)
     assert float(mixed.evaluation.metrics.fell) == 1.0
 
 
-# --- second tier: against the sequential programs, on a tiny task ------------------------------
+# --- against the sequential programs, on a tiny task --------------------------------------------
 
 N_STEPS = 90  # 9 trace rows; the human pulls from 0.05 s
 WINDOW = 30  # 3 windows of 3 rows

@@ -43,6 +43,8 @@ class Gradient(NamedTuple):
     windows: jax.Array  # int: windows differentiated (scenarios x windows)
     dropped: jax.Array  # int: windows left out: fallen in or before them, or a non-finite gradient
     evaluation: B.Evaluation  # aggregated over the set (batch.aggregate)
+    window_norms: jax.Array  # (scenarios, windows): each window's gradient norm (inf where not finite)
+    window_fell: jax.Array  # (scenarios, windows) bool: the robot fell in or before the window
 
 
 class Windowed(NamedTuple):
@@ -123,19 +125,20 @@ def make(
         fell = jnp.any(flags["fallen"] & valid, axis=1)
         keep = jnp.all(jnp.isfinite(grads), axis=1) & ~fell
         grad = jnp.sum(jnp.where(keep[:, None], grads, 0.0), axis=0)
-        return value, grad, jnp.sum(keep), ev
+        norms = jnp.where(jnp.all(jnp.isfinite(grads), axis=1), jnp.linalg.norm(jnp.nan_to_num(grads), axis=1), jnp.inf)
+        return value, grad, jnp.sum(keep), ev, norms, fell
 
     def forward(x, base, scenarios):
         """The start state of every window of every scenario (stacked: scenarios x windows)."""
         return jax.vmap(forward_one, in_axes=(None, None, 0))(x, base, scenarios)
 
     def gradient(x, base, scenarios, starts, reference=None) -> Gradient:
-        values, grads, kept, evs = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(x, base, scenarios, starts, reference)
+        values, grads, kept, evs, norms, fell = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(x, base, scenarios, starts, reference)
         ok = kept > 0
         g = jnp.sum(jnp.where(ok[:, None], grads, 0.0), axis=0) / jnp.maximum(jnp.sum(ok), 1)
         total = kept.shape[0] * n_windows
         return Gradient(loss=jnp.mean(values), grad=g, finite=jnp.any(ok), windows=jnp.asarray(total),
-                        dropped=total - jnp.sum(kept), evaluation=B.aggregate(evs))
+                        dropped=total - jnp.sum(kept), evaluation=B.aggregate(evs), window_norms=norms, window_fell=fell)
 
     return Windowed(forward, gradient, n_windows, window_steps)
 
