@@ -125,7 +125,8 @@ def grads(args, command: str) -> int:
             row["points"][name] = {"loss": float(g.loss[i]), "grad": np.asarray(g.grad[i], float).tolist(),
                                    "finite": bool(g.finite[i]), "windows": int(g.windows[i]), "dropped": int(g.dropped[i]),
                                    "window_norms": np.asarray(g.window_norms[i, 0], float).tolist(),
-                                   "window_fell": np.asarray(g.window_fell[i, 0]).tolist()}
+                                   "window_fell": np.asarray(g.window_fell[i, 0]).tolist(),
+                                   "window_kept": np.asarray(g.window_kept[i, 0]).tolist()}
         out["windows"].append(row)
         print(f"W {row['window_s']:g} s ({win.n_windows} windows): forward {row['forward_s']:.2f} s, gradient "
               f"{row['gradient_s']:.2f} s (compilation {row['forward_compile_s']:.1f} and {row['gradient_compile_s']:.1f} s); "

@@ -34,6 +34,8 @@ def test_bad_window_lengths_are_refused(robot):
         W.make(robot, 95, 30, ("wheel_kp",))
     with pytest.raises(ValueError, match="unknown tunable parameter .wheel_kq."):
         W.make(robot, 90, 30, ("wheel_kq",))
+    with pytest.raises(ValueError, match="fall_onset"):
+        W.make(robot, 90, 30, ("wheel_kp",), fall_onset=-1.0)
 
 
 def test_each_window_starts_where_the_whole_tasks_rollout_is(robot, tuner_problem, c_rollout):
@@ -153,3 +155,20 @@ def test_truncation_changes_the_gradient(tiny_windows):
     scenarios = tuner_set().scenarios
     grads = [np.asarray(_tiny_gradient(tiny_windows, w, base, scenarios).grad) for w in (WINDOW, N_STEPS)]
     assert not np.allclose(grads[0], grads[1], rtol=1e-6)
+
+
+def test_the_windows_before_a_fall_are_dropped_with_it():
+    """kept_windows on hand-made flags: 4 windows of 10 rows, a fall at row 25 (window 2) and an
+    onset of 10 rows: windows 2 and 3 fell, window 1 ends 5 rows before the fall (dropped), window 0
+    15 rows before (kept); no fall: every finite window kept, the last one past the task's end too;
+    a fall in the rows past the task's end is not the task's."""
+    rows = np.arange(40).reshape(4, 10)
+    finite = jnp.array([True, True, True, True])
+    kept, fell = W.kept_windows(jnp.asarray(rows >= 25), finite, 40, 10)
+    assert kept.tolist() == [True, False, False, False] and fell.tolist() == [False, False, True, True]
+    kept, _ = W.kept_windows(jnp.asarray(rows >= 25), finite, 40, 0)
+    assert kept.tolist() == [True, True, False, False]
+    kept, fell = W.kept_windows(jnp.zeros((4, 10), bool), finite.at[2].set(False), 35, 10)
+    assert kept.tolist() == [True, True, False, True] and not fell.any()
+    kept, fell = W.kept_windows(jnp.asarray(rows >= 37), finite, 35, 10)
+    assert kept.all() and not fell.any()

@@ -11,9 +11,12 @@ scenario.
 With one window as long as the task this is grad.make_gradient's full gradient; with windows of
 k trace rows it is the gradient of sim.make_rollout(..., truncate_every=k) (truncated
 backpropagation), computed window by window in parallel instead of in one sequence
-(tests/test_windows.py checks both). A window in which the robot fell (or that starts fallen), or
-whose gradient is not finite, is dropped from the sum and counted (Gradient.dropped): a fall
-freezes the state, and the gradient through it says nothing about the gains.
+(tests/test_windows.py checks both). A window in which the robot fell (or that starts fallen), one
+that ends less than `fall_onset` seconds before the fall, or one whose gradient is not finite, is
+dropped from the sum and counted (Gradient.dropped): a fall freezes the state, and the gradient
+through it, or through the tipping that leads to it, says nothing about the gains (on a drawn
+partner the 1 s window before a fall had a gradient norm of 2e24 where the others had 0.01 to
+1.7: docs/gpu.md, "The whole task's gradient in windows").
 
 The forward is the gradient method's own (MJX, `forward`); any rollout that reached the same
 states serves (`starts` is a stacked sim carry, one per window).
@@ -41,10 +44,11 @@ class Gradient(NamedTuple):
     grad: jax.Array  # (n,) mean over the scenarios of the sum of their kept windows' gradients
     finite: jax.Array  # bool: at least one window was kept (grad is then finite)
     windows: jax.Array  # int: windows differentiated (scenarios x windows)
-    dropped: jax.Array  # int: windows left out: fallen in or before them, or a non-finite gradient
+    dropped: jax.Array  # int: windows left out: fallen in, before or within fall_onset after them, or a non-finite gradient
     evaluation: B.Evaluation  # aggregated over the set (batch.aggregate)
     window_norms: jax.Array  # (scenarios, windows): each window's gradient norm (inf where not finite)
     window_fell: jax.Array  # (scenarios, windows) bool: the robot fell in or before the window
+    window_kept: jax.Array  # (scenarios, windows) bool: the window's gradient is in the sum
 
 
 class Windowed(NamedTuple):
@@ -66,13 +70,15 @@ def make(
     robot: rb.Robot, n_steps: int, window_steps: int, names: Sequence[str], *, decimation: int = sim.DECIMATION,
     weights: cost.LossWeights = cost.LossWeights(), design: ctl.Design = ctl.Design(), fall_pitch: float = sim.FALL_PITCH,
     transform: Callable[[jax.Array], jax.Array] | None = None, checkpoint: bool = True, engine: str | E.Engine = "mjx",
+    fall_onset: float = 1.0,
 ) -> Windowed:
     """The windowed gradient of the loss of n_steps (a multiple of decimation) in windows of
     window_steps (a multiple of decimation; a window >= n_steps: the full gradient).
 
     transform: maps the differentiated vector to the tuned parameters' values (default: identity;
     the tuner passes its coordinates' map). checkpoint: rematerialise each trace row's segment in
-    the reverse pass (memory per row, not per step), as grad.make_loss."""
+    the reverse pass (memory per row, not per step), as grad.make_loss. fall_onset: seconds before
+    a fall whose windows are dropped too (kept_windows)."""
     names = G.check_tunable(names)
     if n_steps <= 0 or n_steps % decimation:
         raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
@@ -86,7 +92,9 @@ def make(
     loop = sim.closed_loop(robot, eng, controller=ctl.make(robot, design), fall_pitch=fall_pitch)
     to_theta = transform or (lambda x: x)
     dt = robot.dt * decimation
-    valid = (jnp.arange(n_windows)[:, None] * segments + jnp.arange(segments)[None, :]) < n_rows  # (windows, rows)
+    if not fall_onset >= 0:
+        raise ValueError(f"fall_onset must be a non-negative number of seconds, got {fall_onset}")
+    onset_rows = int(round(fall_onset / dt))
 
     def params_of(x, base):
         return G.with_values(base, names, to_theta(x))
@@ -122,25 +130,41 @@ def make(
 
         (value, ev), cotangent = jax.value_and_grad(loss_of, has_aux=True)(floats)
         (grads,) = pullback(cotangent)  # (windows, n)
-        fell = jnp.any(flags["fallen"] & valid, axis=1)
-        keep = jnp.all(jnp.isfinite(grads), axis=1) & ~fell
+        finite = jnp.all(jnp.isfinite(grads), axis=1)
+        keep, fell = kept_windows(flags["fallen"], finite, n_rows, onset_rows)
         grad = jnp.sum(jnp.where(keep[:, None], grads, 0.0), axis=0)
-        norms = jnp.where(jnp.all(jnp.isfinite(grads), axis=1), jnp.linalg.norm(jnp.nan_to_num(grads), axis=1), jnp.inf)
-        return value, grad, jnp.sum(keep), ev, norms, fell
+        norms = jnp.where(finite, jnp.linalg.norm(jnp.nan_to_num(grads), axis=1), jnp.inf)
+        return value, grad, jnp.sum(keep), ev, norms, fell, keep
 
     def forward(x, base, scenarios):
         """The start state of every window of every scenario (stacked: scenarios x windows)."""
         return jax.vmap(forward_one, in_axes=(None, None, 0))(x, base, scenarios)
 
     def gradient(x, base, scenarios, starts, reference=None) -> Gradient:
-        values, grads, kept, evs, norms, fell = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(x, base, scenarios, starts, reference)
+        values, grads, kept, evs, norms, fell, keep = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(
+            x, base, scenarios, starts, reference)
         ok = kept > 0
         g = jnp.sum(jnp.where(ok[:, None], grads, 0.0), axis=0) / jnp.maximum(jnp.sum(ok), 1)
         total = kept.shape[0] * n_windows
         return Gradient(loss=jnp.mean(values), grad=g, finite=jnp.any(ok), windows=jnp.asarray(total),
-                        dropped=total - jnp.sum(kept), evaluation=B.aggregate(evs), window_norms=norms, window_fell=fell)
+                        dropped=total - jnp.sum(kept), evaluation=B.aggregate(evs), window_norms=norms, window_fell=fell,
+                        window_kept=keep)
 
     return Windowed(forward, gradient, n_windows, window_steps)
+
+
+def kept_windows(fallen: jax.Array, finite: jax.Array, n_rows: int, onset_rows: int) -> tuple[jax.Array, jax.Array]:
+    """(kept, fell) of each window from its rows' fall flags (windows, rows a window) and whether
+    its gradient is finite (windows,): a window is kept when its gradient is finite and it ends at
+    least onset_rows trace rows before the first row (of the task's n_rows) in which the robot has
+    fallen; fell: the robot fell in or before it."""
+    n_windows, segments = fallen.shape
+    row = jnp.arange(n_windows)[:, None] * segments + jnp.arange(segments)[None, :]
+    fallen = fallen & (row < n_rows)  # rows past the task's end are not the task's
+    first_fall = jnp.min(jnp.where(fallen, row, n_windows * segments))  # no fall: the last window's end
+    ends = (jnp.arange(n_windows) + 1) * segments
+    clear = ~jnp.any(fallen) | (ends <= first_fall - onset_rows)
+    return finite & clear, jnp.any(fallen, axis=1)
 
 
 def _split(rows: sim.Trace) -> tuple[dict, dict]:
@@ -156,4 +180,4 @@ def _trace(floats: dict, flags: dict, n_rows: int) -> sim.Trace:
     return sim.Trace(**flat)
 
 
-__all__ = ["Gradient", "Windowed", "make", "n_windows_for"]
+__all__ = ["Gradient", "Windowed", "kept_windows", "make", "n_windows_for"]
