@@ -1,4 +1,5 @@
 """scenarios.py: named and randomised sets, drawn trajectories inside their ranges, one-line errors."""
+import jax
 import numpy as np
 import pytest
 
@@ -77,3 +78,29 @@ def test_a_random_trajectory_set_draws_a_trajectory_per_partner():
 def test_bad_specs_are_one_line_errors(spec, match):
     with pytest.raises(ValueError, match=match):
         S.build(spec, G)
+
+
+def test_a_turning_carry_turns_ninety_degrees_at_its_speed_then_stops():
+    sc = S.turning_carry(2.0, 0.3, 2.0, 1.5, G)
+    _, vel, _ = human.desired(sc, np.float64(3.0))
+    np.testing.assert_allclose(np.asarray(vel), [0.3, 0.0], atol=1e-12)  # along W X before the turn
+    _, vel, _ = human.desired(sc, np.float64(5.5))
+    np.testing.assert_allclose(np.asarray(vel), [0.0, 0.3], atol=1e-12)  # along W Y after it
+    _, vel, _ = human.desired(sc, np.float64(human.duration(sc)))
+    np.testing.assert_allclose(np.asarray(vel), [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(sc.human_k), 2.0 * np.asarray(human.TSUJI_K))
+    assert float(sc.object_weight) == pytest.approx(2.0 * G)
+    assert S.turning_label(2.0, 0.3, 2.0, 3.0) == "2.0kg-x2.0-0.30-turn3s"
+
+
+def test_the_turning_set_holds_the_grid_each_carry_over_its_own_length():
+    ts = S.turning_carries(G)
+    assert ts.size == len(S.TURNING_GRID) == 18 and len(set(ts.labels)) == 18
+    for i, (mass, speed, factor, turn) in enumerate(S.TURNING_GRID):
+        assert ts.durations[i] == pytest.approx(8.5 + turn)  # 1 + 1 + 1.5 + turn + 1 + 1 + 3 s
+        assert float(ts.scenarios.object_weight[i]) == pytest.approx(mass * G)
+        np.testing.assert_allclose(np.asarray(ts.scenarios.human_m[i]), factor * np.asarray(human.TSUJI_M))
+        assert float(_speeds(jax.tree.map(lambda a, i=i: a[i], ts.scenarios)).max()) == pytest.approx(speed)
+    # the partner range's corners: 0.5 to 2.5 kg, half to twice Tsuji's impedance
+    assert {m for m, *_ in S.TURNING_GRID} == {0.5, 1.0, 1.5, 2.0, 2.5}
+    assert {f for _, _, f, _ in S.TURNING_GRID} == {0.5, 1.0, 2.0}

@@ -19,6 +19,7 @@ from tune import checkpoint as CK
 from tune import evaluate as EV
 from tune import optimize as O
 from tune import report as RE
+from twmm_jax import scenarios as S
 from twmm_jax.control import params as P
 
 ITERATIONS, STARTS = 4, 2
@@ -137,7 +138,7 @@ def test_first_iterations_judge_the_best_candidate_a_shorter_run_had(random_run,
         assert "--first must be an iteration count from 1 to the run's 3" in capsys.readouterr().err
 
 
-def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
+def test_evaluate_on_every_group_and_both_engines(random_run, capsys):
     out, _ = random_run
     assert EV.main([str(out), "--horizon", "0.3"]) == 0
     df = pd.read_csv(out / "evaluation.csv")
@@ -145,6 +146,7 @@ def test_evaluate_on_four_groups_and_both_engines(random_run, capsys):
     held = tomllib.loads((out / O.CONFIG).read_text())["evaluate"]
     assert (df[df.group == "held_out"].scenarios == len(held["names"]) + 1).all()  # the names and one drawn partner
     assert (df[df.group == "partners"].scenarios == 8).all()
+    assert (df[df.group == "turning"].scenarios == len(S.TURNING_GRID)).all()
     assert df[df.params == "paper"].burden_vs_paper.abs().max() == pytest.approx(0.0)
     paper_rows = df[df.params == "paper"]
     assert (paper_rows.upright == paper_rows.scenarios - paper_rows.falls).all()

@@ -1,24 +1,11 @@
-"""turning.py: the turning carries' trajectories, the wheels' floor contact read from a qpos (against
+"""turning.py: the wheels' floor contact read from a qpos (against
 mj_forward's contacts), the roll of the body, and bad input answered by a one-line error."""
 import mujoco
 import numpy as np
 import pytest
 
-from twmm_jax import human, sim
+from twmm_jax import sim
 from twmm_jax import turning as TU
-
-
-def test_a_carry_turns_ninety_degrees_at_its_speed_then_stops():
-    sc = TU.carry(2.0, 0.3, 2.0, 1.5, 9.81)
-    _, vel, _ = human.desired(sc, np.float64(3.0))
-    np.testing.assert_allclose(np.asarray(vel), [0.3, 0.0], atol=1e-12)  # along W X before the turn
-    _, vel, _ = human.desired(sc, np.float64(5.5))
-    np.testing.assert_allclose(np.asarray(vel), [0.0, 0.3], atol=1e-12)  # along W Y after it
-    _, vel, _ = human.desired(sc, np.float64(human.duration(sc)))
-    np.testing.assert_allclose(np.asarray(vel), [0.0, 0.0], atol=1e-12)
-    np.testing.assert_allclose(np.asarray(sc.human_k), 2.0 * np.asarray(human.TSUJI_K))
-    assert float(sc.object_weight) == pytest.approx(2.0 * 9.81)
-    assert TU.carry_name(2.0, 0.3, 2.0, 3.0) == "2.0kg-x2.0-0.30-turn3s"
 
 
 def test_wheel_contacts_at_rest_and_lifted(robot):

@@ -1,11 +1,14 @@
 """python -m tune.evaluate DIR: the tuned parameters against Table IV's, the working paper gains
-and a controller that never reconfigures (K_p^phi = 0), on four groups of scenarios:
+and a controller that never reconfigures (K_p^phi = 0), on five groups of scenarios:
 
 - paper: the paper's scenario alone (the task the results are judged on);
 - trained: the run's training set (its [scenarios] section);
 - held_out: the run's [evaluate] section (other trajectories, other humans and objects);
 - partners: the range of partners a user will meet (scenarios.partner_range: humans from half to
-  twice Tsuji's impedance, objects from 0.5 to 2.5 kg, a creep and a brisk carry).
+  twice Tsuji's impedance, objects from 0.5 to 2.5 kg, a creep and a brisk carry);
+- turning: the same range through a 90-degree turn (scenarios.turning_carries, the grid of
+  python -m twmm_jax.turning: 0.5 to 2 kg at 0.3 m/s and 2.5 kg at 0.2 m/s, half to twice
+  Tsuji's impedance, the turn over 1.5 s, and over 3 s for 2 kg).
 
 Per parameter set and group: the human's burden (RMS |F_hum| averaged over the group, its change
 against the paper's gains over the whole group and over the scenarios in which neither set fell
@@ -36,7 +39,7 @@ from tune import config as C
 from tune import report
 
 SETS = ("table_iv", "paper", "tuned", "never_reconfigures")
-GROUPS = ("paper", "trained", "held_out", "partners")
+GROUPS = ("paper", "trained", "held_out", "partners", "turning")
 ENGINE_TOL = 0.10  # the tuned-vs-paper change in RMS force may differ by this much between the engines
 
 
@@ -170,13 +173,17 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
         "trained": S.build(C.set_spec(cfg["scenarios"]), g),
         "held_out": S.build(C.set_spec(cfg["evaluate"]), g),
         "partners": S.partner_range(g),
+        "turning": S.turning_carries(g),
     }
     cands = candidates(best)
     batch = P.stack(list(cands.values()))
     # groups of about the same length share a batch (one compiled function each): fewer padded steps;
     # with a horizon every rollout runs it, so all groups share one batch (one compilation)
     rows, per_scenario = [], []
-    buckets = [tuple(sets)] if horizon else _buckets(sets)
+    # the turning carries in a batch of their own: a batch's size moves XLA's rounding by a few ulp,
+    # which after a wheel's lift-off can decide a fall (docs/fidelity.md), so the other groups keep
+    # the batches they had without them
+    buckets = [tuple(sets)] if horizon else _buckets({k: v for k, v in sets.items() if k != "turning"}) + [("turning",)]
     stacked = []
     for bucket in buckets:
         labels = [(grp, label) for grp in bucket for label in sets[grp].labels]

@@ -189,6 +189,32 @@ def partner_range(gravity: float) -> ScenarioSet:
     return stack(items, labels)
 
 
+# Carries through a 90-degree turn (twmm_jax.turning): (object kg, speed m/s, impedance factor, turn s).
+# The partner range's masses and impedances at 0.3 m/s, 2.5 kg at 0.2 m/s, and the 2 kg carries again
+# with the turn over 3 s instead of 1.5.
+TURNING_GRID = tuple([(m, 0.3, f, 1.5) for m in (0.5, 1.0, 1.5, 2.0) for f in (0.5, 1.0, 2.0)]
+                     + [(2.5, 0.2, f, 1.5) for f in (0.5, 1.0, 2.0)] + [(2.0, 0.3, f, 3.0) for f in (0.5, 1.0, 2.0)])
+
+
+def turning_label(mass: float, speed: float, factor: float, turn: float) -> str:
+    """A turning carry's name: '2.0kg-x2.0-0.30', with '-turn3s' where the turn is not 1.5 s."""
+    return f"{mass:.1f}kg-x{factor:.1f}-{speed:.2f}" + ("" if turn == 1.5 else f"-turn{turn:g}s")
+
+
+def turning_carry(mass: float, speed: float, factor: float, turn: float, gravity: float) -> human.Scenario:
+    """At rest 1 s, speed up over 1 s to `speed` along W X, 1.5 s on, turn to W Y over `turn` s, 1 s
+    on, stop over 1 s, hold 3 s; the partner's M, D and K `factor` times Tsuji's, the object `mass` kg."""
+    t, v = human.segments((1.0, (0, 0)), (1.0, (speed, 0)), (1.5, (speed, 0)), (turn, (0, speed)),
+                          (1.0, (0, speed)), (1.0, (0, 0)), (3.0, (0, 0)))
+    return human.make_scenario(t, v, human_m=factor * np.asarray(human.TSUJI_M), human_d=factor * np.asarray(human.TSUJI_D),
+                               human_k=factor * np.asarray(human.TSUJI_K), object_weight=mass * gravity)
+
+
+def turning_carries(gravity: float) -> ScenarioSet:
+    """TURNING_GRID's 18 carries through a 90-degree turn (an evaluation set: tune.evaluate's `turning`)."""
+    return stack([turning_carry(*c, gravity) for c in TURNING_GRID], [turning_label(*c) for c in TURNING_GRID])
+
+
 def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
     """The evaluation set: the other trajectories, and humans and objects not trained on."""
     return SetSpec(names=("stop_and_go", "turn", "slow", "fast"), n_random=n_random, seed=seed,
@@ -196,4 +222,5 @@ def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
 
 
 __all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "length_buckets", "partner_range", "pad_knots",
-           "random_trajectory", "randomised", "stack"]
+           "random_trajectory", "randomised", "stack", "TURNING_GRID",
+           "turning_carries", "turning_carry", "turning_label"]

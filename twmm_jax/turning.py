@@ -9,6 +9,8 @@ Each carry: at rest 1 s, speed up over 1 s to `speed` along W X, 1.5 s on, turn 
 0.2 m/s, partners of half, once and twice Tsuji's impedance, a 1.5 s turn (and a 3 s one for 2 kg),
 each with the working paper gains, Table IV's and the CPU default's tuned gains
 (`docs/tune_cpu_8gen/best_params.json`, or `--tuned FILE`), in MuJoCo's C engine, float64.
+The carries are scenarios.TURNING_GRID (scenarios.turning_carry); tune.evaluate judges every run
+on them too (its `turning` group).
 
 Per carry and gain set: the fall (time), the simulation's divergence, the RMS and peak human
 force, the largest lateral reach of the arm (x_err along Sigma_R Y), the first moment a wheel
@@ -24,25 +26,7 @@ import pathlib
 import sys
 import time
 
-GRID = [(m, 0.3, f, 1.5) for m in (0.5, 1.0, 1.5, 2.0) for f in (0.5, 1.0, 2.0)] + \
-       [(2.5, 0.2, f, 1.5) for f in (0.5, 1.0, 2.0)] + [(2.0, 0.3, f, 3.0) for f in (0.5, 1.0, 2.0)]
 TUNED = pathlib.Path(__file__).resolve().parent.parent / "docs" / "tune_cpu_8gen" / "best_params.json"
-
-
-def carry_name(mass: float, speed: float, factor: float, turn: float) -> str:
-    return f"{mass:.1f}kg-x{factor:.1f}-{speed:.2f}" + ("" if turn == 1.5 else f"-turn{turn:g}s")
-
-
-def carry(mass: float, speed: float, factor: float, turn: float, gravity: float):
-    """The carry as a human.Scenario (see the module docstring)."""
-    import numpy as np
-
-    from twmm_jax import human
-
-    t, v = human.segments((1.0, (0, 0)), (1.0, (speed, 0)), (1.5, (speed, 0)), (turn, (0, speed)),
-                          (1.0, (0, speed)), (1.0, (0, 0)), (3.0, (0, 0)))
-    return human.make_scenario(t, v, human_m=factor * np.asarray(human.TSUJI_M), human_d=factor * np.asarray(human.TSUJI_D),
-                               human_k=factor * np.asarray(human.TSUJI_K), object_weight=mass * gravity)
 
 
 def gain_sets(tuned_path: pathlib.Path) -> dict:
@@ -88,11 +72,12 @@ def run(variant: str, tuned_path: pathlib.Path):
 
     from twmm_jax import c_loop, human, sim
     from twmm_jax import robot as rb
+    from twmm_jax import scenarios as S
     from twmm_jax.control import params as P
 
     robot = rb.load(variant=variant)
     g = float(robot.geometry.gravity)
-    carries = {carry_name(*c): carry(*c, g) for c in GRID}
+    carries = {S.turning_label(*c): S.turning_carry(*c, g) for c in S.TURNING_GRID}
     gains = gain_sets(tuned_path)
     n = max(sim.n_steps_for(robot, human.duration(s)) for s in carries.values())
     stack = lambda trees: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *trees)  # noqa: E731
@@ -172,7 +157,9 @@ def main(argv=None) -> int:
     ap.add_argument("--trace-gains", default="paper", choices=("paper", "table_iv", "tuned"))
     ap.add_argument("--out", default=None, help="write the table as CSV here")
     args = ap.parse_args(argv)
-    names = [carry_name(*c) for c in GRID]
+    from twmm_jax import scenarios as S
+
+    names = [S.turning_label(*c) for c in S.TURNING_GRID]
     if args.trace is not None and args.trace not in names:
         print(f"error: unknown carry {args.trace!r}; known: {', '.join(names)}", file=sys.stderr)
         return 2
