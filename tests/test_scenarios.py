@@ -73,6 +73,8 @@ def test_a_random_trajectory_set_draws_a_trajectory_per_partner():
 @pytest.mark.parametrize("spec, match", [
     (S.SetSpec(trajectories="spline"), "scenarios.trajectories must be one of named, random, got 'spline'"),
     (S.SetSpec(names=("moon",)), "unknown scenario 'moon'"),
+    (S.SetSpec(names=("turning:2kg-x1.0",)), r"unknown scenario 'turning:2kg-x1.0'.*turning:<mass>kg-x<factor>-<speed>"),
+    (S.SetSpec(names=("turning:0kg-x1.0-0.30",)), "unknown scenario 'turning:0kg-x1.0-0.30'"),
     (S.SetSpec(n_random=-1), "n_random must be a non-negative integer"),
 ])
 def test_bad_specs_are_one_line_errors(spec, match):
@@ -104,3 +106,20 @@ def test_the_turning_set_holds_the_grid_each_carry_over_its_own_length():
     # the partner range's corners: 0.5 to 2.5 kg, half to twice Tsuji's impedance
     assert {m for m, *_ in S.TURNING_GRID} == {0.5, 1.0, 1.5, 2.0, 2.5}
     assert {f for _, _, f, _ in S.TURNING_GRID} == {0.5, 1.0, 2.0}
+
+
+def test_a_training_set_names_a_turning_carry_with_its_own_partner_and_object():
+    st = S.build(S.SetSpec(names=("paper", "turning:2.5kg-x2.0-0.20"), n_random=1, trajectories="named"), G)
+    assert st.labels == ("paper", "turning:2.5kg-x2.0-0.20", "paper~0")
+    carry = S.turning_carry(2.5, 0.2, 2.0, 1.5, G)
+    assert float(st.scenarios.object_weight[1]) == pytest.approx(2.5 * G)
+    np.testing.assert_allclose(np.asarray(st.scenarios.human_k[1]), np.asarray(carry.human_k))
+    assert st.durations[1] == pytest.approx(human.duration(carry))
+
+
+def test_any_turning_carry_is_named_by_its_label():
+    for c in S.TURNING_GRID:
+        assert S.parse_turning(S.TURNING_PREFIX + S.turning_label(*c)) == c
+    assert S.parse_turning("turning:2.2kg-x1.8-0.30-turn2s") == (2.2, 0.3, 1.8, 2.0)
+    assert S.parse_turning("turning:2kg-x1-0.3") == (2.0, 0.3, 1.0, 1.5)
+    assert S.parse_turning("paper") is None and S.parse_turning("turning:2.2kg") is None

@@ -32,7 +32,18 @@ def test_roll_of_a_body_turned_about_its_x_axis():
 @pytest.mark.parametrize("argv, message", [
     (["--trace", "9kg"], "unknown carry '9kg'; known: 0.5kg-x0.5-0.30"),
     (["--tuned", "/nonexistent/best_params.json"], "is not a file"),
+    (["--set", "foo=1"], "--set takes PARAM=VALUE with PARAM one of posture_kp"),
+    (["--set", "follow_m=inf"], "--set follow_m takes a finite number, got 'inf'"),
+    (["--trace-span", "2,1"], "--trace-span takes FROM,TO seconds with FROM < TO, got '2,1'"),
+    (["--trace-span", "a,b"], "--trace-span takes FROM,TO seconds, got 'a,b'"),
+    (["--decimation", "0"], "--decimation must be a positive number of steps, got 0"),
 ])
 def test_bad_input_is_one_line(capsys, argv, message):
     assert TU.main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_overrides_reach_every_gain_set():
+    sets = TU.gain_sets(TU.TUNED, TU.parse_overrides(["follow_m=1e6", "g_dob=10"]))
+    assert {(float(p.follow_m), float(p.g_dob)) for p in sets.values()} == {(1e6, 10.0)}
+    assert set(sets) == {"paper", "table_iv", "tuned"}

@@ -17,6 +17,7 @@ run a set in batches of similar length (length_buckets).
 """
 from __future__ import annotations
 
+import re
 from typing import NamedTuple, Sequence
 
 import jax
@@ -69,8 +70,10 @@ def check_spec(spec: SetSpec) -> SetSpec:
     if not spec.names:
         raise ValueError("scenarios.names is empty")
     for n in spec.names:
-        if n not in human.SCENARIOS:
-            raise ValueError(f"unknown scenario {n!r} in scenarios.names; known: {', '.join(human.SCENARIOS)}")
+        if n not in human.SCENARIOS and parse_turning(n) is None:
+            raise ValueError(f"unknown scenario {n!r} in scenarios.names; known: {', '.join(human.SCENARIOS)}, "
+                             f"or {TURNING_PREFIX}<mass>kg-x<factor>-<speed>[-turn<T>s] (a carry through a "
+                             f"90-degree turn, e.g. {TURNING_PREFIX}{turning_label(*TURNING_GRID[-1])})")
     if not _finite_number(spec.n_random) or int(spec.n_random) != spec.n_random or spec.n_random < 0:
         raise ValueError(f"scenarios.n_random must be a non-negative integer, got {spec.n_random!r}")
     if not _finite_number(spec.impedance_sigma) or spec.impedance_sigma < 0:
@@ -152,18 +155,18 @@ def length_buckets(durations: Sequence[float]) -> list[tuple[int, ...]]:
 
 
 def build(spec: SetSpec, gravity: float) -> ScenarioSet:
-    """The named scenarios, then spec.n_random randomised ones (trajectories taken in turn, or
-    drawn: spec.trajectories).
+    """The named scenarios (scenarios.named: human.SCENARIOS, or turning:<carry>), then
+    spec.n_random randomised ones (trajectories taken in turn, or drawn: spec.trajectories).
 
     gravity: the model's, m/s^2 (robot.geometry.gravity), for the objects' weights.
     """
     check_spec(spec)
     rng = np.random.default_rng(spec.seed)
-    items = [human.scenario(n) for n in spec.names]
+    items = [named(n, gravity) for n in spec.names]
     labels = list(spec.names)
     for i in range(spec.n_random):
         name = spec.names[i % len(spec.names)] if spec.trajectories == "named" else "random"
-        base = human.scenario(name) if name != "random" else random_trajectory(rng)
+        base = named(name, gravity) if name != "random" else random_trajectory(rng)
         items.append(randomised(base, rng, spec, gravity))
         labels.append(f"{name}~{i}")
     return stack(items, labels)
@@ -189,6 +192,7 @@ def partner_range(gravity: float) -> ScenarioSet:
     return stack(items, labels)
 
 
+TURNING_PREFIX = "turning:"  # a scenarios.names entry naming one of TURNING_GRID's carries
 # Carries through a 90-degree turn (twmm_jax.turning): (object kg, speed m/s, impedance factor, turn s).
 # The partner range's masses and impedances at 0.3 m/s, 2.5 kg at 0.2 m/s, and the 2 kg carries again
 # with the turn over 3 s instead of 1.5.
@@ -210,6 +214,30 @@ def turning_carry(mass: float, speed: float, factor: float, turn: float, gravity
                                human_k=factor * np.asarray(human.TSUJI_K), object_weight=mass * gravity)
 
 
+_TURNING_LABEL = re.compile(r"(\d+(?:\.\d+)?)kg-x(\d+(?:\.\d+)?)-(\d+(?:\.\d+)?)(?:-turn(\d+(?:\.\d+)?)s)?")
+
+
+def parse_turning(name: str) -> tuple[float, float, float, float] | None:
+    """(mass kg, speed m/s, impedance factor, turn s) of 'turning:<mass>kg-x<factor>-<speed>[-turn<T>s]'
+    (turning_label's form, any numbers > 0; the turn 1.5 s where not given), else None."""
+    if not name.startswith(TURNING_PREFIX):
+        return None
+    m = _TURNING_LABEL.fullmatch(name[len(TURNING_PREFIX):])
+    if m is None:
+        return None
+    mass, factor, speed = (float(x) for x in m.group(1, 2, 3))
+    turn = float(m.group(4)) if m.group(4) else 1.5
+    return (mass, speed, factor, turn) if min(mass, factor, speed, turn) > 0 else None
+
+
+def named(name: str, gravity: float) -> human.Scenario:
+    """A scenario of scenarios.names: a human.SCENARIOS name, or 'turning:<carry>', a turning_carry
+    with its own partner and object (e.g. 'turning:2.0kg-x2.0-0.30', or
+    'turning:2.2kg-x1.8-0.30-turn2s': 2.2 kg, 1.8 times Tsuji's impedance, 0.3 m/s, a 2 s turn)."""
+    carry = parse_turning(name)
+    return human.scenario(name) if carry is None else turning_carry(*carry, gravity)
+
+
 def turning_carries(gravity: float) -> ScenarioSet:
     """TURNING_GRID's 18 carries through a 90-degree turn (an evaluation set: tune.evaluate's `turning`)."""
     return stack([turning_carry(*c, gravity) for c in TURNING_GRID], [turning_label(*c) for c in TURNING_GRID])
@@ -222,5 +250,5 @@ def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
 
 
 __all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "length_buckets", "partner_range", "pad_knots",
-           "random_trajectory", "randomised", "stack", "TURNING_GRID",
+           "named", "parse_turning", "random_trajectory", "randomised", "stack", "TURNING_GRID", "TURNING_PREFIX",
            "turning_carries", "turning_carry", "turning_label"]

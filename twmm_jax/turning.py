@@ -2,6 +2,9 @@
 
     python -m twmm_jax.turning                         # the grid below, both robot variants
     python -m twmm_jax.turning --variant ideal --trace 2.0kg-x2.0-0.30   # one carry's failure, row by row
+    python -m twmm_jax.turning --variant ideal --decimation 1 --trace 1.0kg-x2.0-0.30 --trace-gains table_iv \
+        --trace-span 7.215,7.27                        # every 1 ms step of a divergence
+    python -m twmm_jax.turning --variant ideal --set follow_m=1e6   # every gain set with a value changed
 
 Each carry: at rest 1 s, speed up over 1 s to `speed` along W X, 1.5 s on, turn to W Y over
 `turn` s, 1 s on, stop over 1 s, hold 3 s; the partner's impedance a factor of Tsuji's, the object
@@ -16,7 +19,7 @@ Per carry and gain set: the fall (time), the simulation's divergence, the RMS an
 force, the largest lateral reach of the arm (x_err along Sigma_R Y), the first moment a wheel
 left the floor (no contact at a trace row, mj_forward on its qpos) and the largest roll of the
 body. `--trace NAME` prints that carry's rows around its first lift-off or fall: the wheels'
-contact depth, rates and torques, the pitch and its command, k and the human force.
+contact depth, rates and torques, the pitch, its rate and its command, k and the human force.
 """
 from __future__ import annotations
 
@@ -29,12 +32,36 @@ import time
 TUNED = pathlib.Path(__file__).resolve().parent.parent / "docs" / "tune_cpu_8gen" / "best_params.json"
 
 
-def gain_sets(tuned_path: pathlib.Path) -> dict:
+def gain_sets(tuned_path: pathlib.Path, overrides: dict | None = None) -> dict:
+    """The working paper gains, Table IV's and a run's tuned gains, each with `overrides` laid over it."""
     from twmm_jax.control import params as P
 
     best = json.loads(tuned_path.read_text())["all_tuned_params"]
     tuned = P.PAPER._replace(**{k: v for k, v in best.items() if k in P.Params._fields})
-    return {"paper": P.PAPER, "table_iv": P.TABLE_IV, "tuned": tuned}
+    sets = {"paper": P.PAPER, "table_iv": P.TABLE_IV, "tuned": tuned}
+    return {k: v._replace(**(overrides or {})) for k, v in sets.items()}
+
+
+def parse_overrides(items) -> dict:
+    """['follow_m=1e6', ...] -> {'follow_m': 1e6}: a Params field and a finite number each, else a
+    one-line ValueError naming it."""
+    import math
+
+    from twmm_jax.control import params as P
+
+    out = {}
+    for item in items or ():
+        key, sep, value = item.partition("=")
+        if not sep or key not in P.Params._fields:
+            raise ValueError(f"--set takes PARAM=VALUE with PARAM one of {', '.join(P.Params._fields)}, got {item!r}")
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not math.isfinite(number):
+            raise ValueError(f"--set {key} takes a finite number, got {value!r}")
+        out[key] = number
+    return out
 
 
 def wheel_contacts(robot, qpos):
@@ -65,7 +92,7 @@ def roll_of(qpos):
     return np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
 
 
-def run(variant: str, tuned_path: pathlib.Path):
+def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, decimation: int = 10):
     """The grid's traces on one robot variant: (robot, carries, gain names, Trace with axes (gains, carries))."""
     import jax
     import jax.numpy as jnp
@@ -78,10 +105,10 @@ def run(variant: str, tuned_path: pathlib.Path):
     robot = rb.load(variant=variant)
     g = float(robot.geometry.gravity)
     carries = {S.turning_label(*c): S.turning_carry(*c, g) for c in S.TURNING_GRID}
-    gains = gain_sets(tuned_path)
-    n = max(sim.n_steps_for(robot, human.duration(s)) for s in carries.values())
+    gains = gain_sets(tuned_path, overrides)
+    n = max(sim.n_steps_for(robot, human.duration(s), decimation) for s in carries.values())
     stack = lambda trees: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *trees)  # noqa: E731
-    loop = c_loop.make_batch_rollout(robot, n)
+    loop = c_loop.make_batch_rollout(robot, n, decimation)
     trace = c_loop.over_set(loop, stack([P.as_arrays(p) for p in gains.values()]), stack(list(carries.values())))
     return robot, carries, list(gains), trace
 
@@ -125,8 +152,9 @@ def format_rows(rows) -> str:
     return "\n".join(out)
 
 
-def print_trace(robot, carries, gains, trace, name: str, gain: str) -> None:
-    """One carry's rows around its first wheel lift-off (or fall): what the controller and the floor did."""
+def print_trace(robot, carries, gains, trace, name: str, gain: str, span: tuple[float, float] | None = None) -> None:
+    """One carry's rows around its first wheel lift-off (or fall), or every row from span[0] to span[1]
+    seconds: what the controller and the floor did."""
     import numpy as np
 
     a, b = gains.index(gain), list(carries).index(name)
@@ -139,10 +167,12 @@ def print_trace(robot, carries, gains, trace, name: str, gain: str) -> None:
     print(f"{name} with the {gain} gains: rows around {'the first wheel lift-off' if lifted.any() else 'the fall'} "
           f"(contact depth mm; nan: the wheel is off the floor)")
     print(f"{'t':>6} {'depth r':>8} {'depth l':>8} {'rate r':>7} {'rate l':>7} {'torque r':>9} {'torque l':>9} "
-          f"{'q0':>7} {'q0_cmd':>7} {'k':>5} {'phi_dot':>8} {'F_x':>7} {'F_y':>7} {'reach y':>8} fell")
-    for i in range(max(0, event - 60), min(len(tr["t"]), event + 60), 5):
-        print(f"{tr['t'][i]:6.2f} {1e3 * contact[i, 0]:8.2f} {1e3 * contact[i, 1]:8.2f} {rates[i, 0]:7.2f} {rates[i, 1]:7.2f} "
-              f"{tr['ctrl'][i, 0]:9.1f} {tr['ctrl'][i, 1]:9.1f} {tr['q0'][i]:7.3f} {tr['q0_cmd'][i]:7.3f} {tr['k'][i]:5.2f} "
+          f"{'q0':>7} {'q0_dot':>7} {'q0_cmd':>7} {'k':>5} {'phi_dot':>8} {'F_x':>7} {'F_y':>7} {'reach y':>8} fell")
+    picked = range(max(0, event - 60), min(len(tr["t"]), event + 60), 5) if span is None else \
+        np.flatnonzero((tr["t"] >= span[0] - 1e-9) & (tr["t"] <= span[1] + 1e-9) & ~tr["fallen"])
+    for i in picked:
+        print(f"{tr['t'][i]:6.3f} {1e3 * contact[i, 0]:8.2f} {1e3 * contact[i, 1]:8.2f} {rates[i, 0]:7.2f} {rates[i, 1]:7.2f} "
+              f"{tr['ctrl'][i, 0]:9.1f} {tr['ctrl'][i, 1]:9.1f} {tr['q0'][i]:7.3f} {tr['q0_dot'][i]:7.2f} {tr['q0_cmd'][i]:7.3f} {tr['k'][i]:5.2f} "
               f"{tr['phi_dot'][i]:8.2f} {tr['f_hum'][i, 0]:7.1f} {tr['f_hum'][i, 1]:7.1f} {tr['x_err'][i, 1]:8.3f} "
               f"{int(tr['fallen'][i])}")
 
@@ -155,8 +185,24 @@ def main(argv=None) -> int:
     ap.add_argument("--tuned", default=str(TUNED), help="a run's best_params.json (its all_tuned_params)")
     ap.add_argument("--trace", default=None, help="print this carry's rows around its first lift-off or fall")
     ap.add_argument("--trace-gains", default="paper", choices=("paper", "table_iv", "tuned"))
+    ap.add_argument("--trace-span", default=None, metavar="FROM,TO",
+                    help="print the traced carry's every row from FROM to TO s instead (with --decimation 1: every step)")
+    ap.add_argument("--set", action="append", default=[], metavar="PARAM=VALUE",
+                    help="lay this value over every gain set (repeatable), e.g. --set follow_m=1e6")
+    ap.add_argument("--decimation", type=int, default=10, help="simulation steps between trace rows (1 ms each; default 10)")
     ap.add_argument("--out", default=None, help="write the table as CSV here")
     args = ap.parse_args(argv)
+    try:
+        overrides = parse_overrides(args.set)
+        span = None if args.trace_span is None else tuple(float(x) for x in args.trace_span.split(","))
+        if span is not None and (len(span) != 2 or not span[0] < span[1]):
+            raise ValueError(f"--trace-span takes FROM,TO seconds with FROM < TO, got {args.trace_span!r}")
+        if args.decimation < 1:
+            raise ValueError(f"--decimation must be a positive number of steps, got {args.decimation}")
+    except ValueError as e:
+        msg = str(e) if "--" in str(e) else f"--trace-span takes FROM,TO seconds, got {args.trace_span!r}"
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
     from twmm_jax import scenarios as S
 
     names = [S.turning_label(*c) for c in S.TURNING_GRID]
@@ -173,12 +219,12 @@ def main(argv=None) -> int:
     rows = []
     for variant in (("modelled", "ideal") if args.variant == "both" else (args.variant,)):
         t0 = time.perf_counter()
-        robot, carries, gains, trace = run(variant, tuned)
+        robot, carries, gains, trace = run(variant, tuned, overrides, args.decimation)
         rows += table(robot, variant, carries, gains, trace, robot.dt)
         print(f"{variant}: {len(gains)} gain sets x {len(carries)} carries in {time.perf_counter() - t0:.0f} s",
               file=sys.stderr)
         if args.trace:
-            print_trace(robot, carries, gains, trace, args.trace, args.trace_gains)
+            print_trace(robot, carries, gains, trace, args.trace, args.trace_gains, span)
     print(format_rows(rows))
     if args.out:
         import pandas as pd
