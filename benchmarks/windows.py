@@ -9,13 +9,14 @@ Two stages, which can run on different machines:
     # 2. central differences of the whole task's loss on MuJoCo's C engine (float64), the table
     python -m benchmarks.windows table grads.json --out docs/benchmarks/windows_paper.json
 
-`--scenario` indexes the CPU default's training set (`tune.config.defaults(gpu=False)`): 0 is the
-paper's scenario (50.3 s), 1 the first drawn partner. The loss is the tuner's (its weights, its
-balance guard against the base gains' own rollout of the scenario). Per W and point the table
-gives the gradient's cosine with the differences, the windows dropped (fallen) of those
-differentiated, and the loss change of a step of --descent-step along -g/|g| in z beside the same
-step along the differences' own direction (the best a unit step can do to first order): a
-gradient earns its place where its step lowers the loss about as much.
+`--scenario` indexes the training set of the run whose gains are the second point (`--tuned`,
+its config.toml beside it; by default `docs/tune_cpu_no_turns`, the CPU default trained without
+turning carries): 0 is the paper's scenario (50.3 s), 1 the first drawn partner. The loss is the
+tuner's (its weights, its balance guard against the base gains' own rollout of the scenario). Per
+W and point the table gives the gradient's cosine with the differences, the windows dropped
+(fallen) of those differentiated, and the loss change of a step of --descent-step along -g/|g| in
+z beside the same step along the differences' own direction (the best a unit step can do to first
+order): a gradient earns its place where its step lowers the loss about as much.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ import json
 import sys
 import time
 
-DEFAULT_TUNED = "docs/tune_cpu_8gen/best_params.json"
+DEFAULT_TUNED = "docs/tune_cpu_no_turns/best_params.json"
 
 
 def parser() -> argparse.ArgumentParser:
@@ -56,8 +57,12 @@ def main(argv=None) -> int:
 
 
 def problem_for(index: int, tuned: str, horizon: float = 0.0):
-    """(cfg, robot, the one-scenario problem, {point: z}) of the CPU default's training scenario
-    `index`, over its first `horizon` seconds (0: all of it)."""
+    """(cfg, robot, the one-scenario problem, {point: z}) of training scenario `index` of the run
+    whose best_params.json is `tuned` (its config.toml beside it), over its first `horizon` seconds
+    (0: all of it)."""
+    import pathlib
+    import tomllib
+
     import jax
     import numpy as np
 
@@ -67,7 +72,9 @@ def problem_for(index: int, tuned: str, horizon: float = 0.0):
     from twmm_jax import robot as rb
     from twmm_jax import scenarios as S
 
-    cfg = C.resolve(C.merge(C.defaults(gpu=False), {"tune": {"horizon": horizon, "engine": "c"}}))  # the CPU run's
+    with open(pathlib.Path(tuned).parent / "config.toml", "rb") as f:
+        run_cfg = C.saved(tomllib.load(f))
+    cfg = C.resolve(C.merge(run_cfg, {"tune": {"horizon": horizon, "engine": "c"}}))
     robot = rb.load()
     full = S.build(C.set_spec(cfg["scenarios"]), float(robot.geometry.gravity))
     if not 0 <= index < full.size:

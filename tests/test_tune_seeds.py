@@ -28,8 +28,10 @@ PAPER = {g: _group(10.0) for g in SD.GROUPS}
 
 
 def test_checks_against_the_paper_gains(tmp_path):
-    good = {"paper": _group(4.0, v=0.4), "held_out": _group(5.0), "partners": _group(7.0)}  # -60, -50, -30 %
-    bad = {"paper": _group(4.0, v=0.6), "held_out": _group(5.1, peak=21.0), "partners": _group(6.0, falls=1)}
+    good = {"paper": _group(4.0, v=0.4), "held_out": _group(5.0), "partners": _group(7.0),
+            "turning": _group(10.0)}  # -60, -50, -30, 0 %
+    bad = {"paper": _group(4.0, v=0.6), "held_out": _group(5.1, peak=21.0), "partners": _group(6.0, falls=1),
+           "turning": _group(10.1)}
     _evaluation(tmp_path / "seed0" / "evaluation.csv", good, PAPER)
     _evaluation(tmp_path / "seed3" / "evaluation.csv", bad, PAPER)
     df = SD.judge(tmp_path, [0, 3]).set_index(["seed", "group"])
@@ -38,6 +40,7 @@ def test_checks_against_the_paper_gains(tmp_path):
     assert not df.loc[(3, "paper"), "ok_reconfigures"] and df.loc[(3, "paper"), "ok_force"]
     assert not df.loc[(3, "held_out"), "ok_force"] and not df.loc[(3, "held_out"), "ok_peak"]
     assert not df.loc[(3, "partners"), "ok_no_fall"] and df.loc[(3, "partners"), "ok_force"]
+    assert not df.loc[(3, "turning"), "ok_force"] and df.loc[(3, "turning"), "ok_no_fall"]  # 1 % more force
     text = SD.format_table(df.reset_index())
     assert "seeds meeting every check: 0 of 2" in text
     assert "x (reconfigures)" in text and "x (force, peak)" in text
@@ -51,7 +54,7 @@ def test_finished_seeds_are_kept_and_the_table_written(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "seed 1: finished" in err and "seed 2: finished" in err
     table = pd.read_csv(tmp_path / "seeds.csv")
-    assert list(table["seed"]) == [1, 1, 1, 2, 2, 2] and table["ok"].all()
+    assert list(table["seed"]) == [1] * len(SD.GROUPS) + [2] * len(SD.GROUPS) and table["ok"].all()
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -115,10 +115,16 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # candidate that balances worse than the base ranks behind one that does not.
 SEARCH_WEIGHTS = {"balance_scale": 0.02, "guard": 30.0}
 CPU_PARTNERS = 6
-CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "budget": 8 * 12 * (1 + CPU_PARTNERS),
-                     "start_spread": 0.5},
+# Two brisk turning carries with heavy objects and stiff partners beside the paper's scenario, off
+# the grid tune.evaluate judges (its `turning` group): trained without them, the CPU default's gains
+# fell in the grid's 3 s turn with 2 kg and a stiff partner and saved 2 % held out and 1 % on the
+# partner range; with them (seed 0, one run each) they fell in none of the 18 and saved 11 % and
+# 21 % (docs/tuning.md, "The CPU default"). Eight generations of them all: 864 rollouts.
+CPU_NAMES = ["paper", "turning:2.2kg-x1.8-0.30-turn2s", "turning:1.8kg-x2.0-0.35"]
+CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64",
+                     "budget": 8 * 12 * (len(CPU_NAMES) + CPU_PARTNERS), "start_spread": 0.5},
             "weights": SEARCH_WEIGHTS,
-            "scenarios": {"names": ["paper"], "n_random": CPU_PARTNERS, "trajectories": "random", **PARTNERS},
+            "scenarios": {"names": CPU_NAMES, "n_random": CPU_PARTNERS, "trajectories": "random", **PARTNERS},
             "evaluate": {"n_random": 2}}
 # A GPU takes the full size: CMA-ES on MJX over the paper's whole scenario and 15 partners, 256
 # candidates a generation (4,096 rollouts in one batch: 66 s a generation on one H200), 6 generations.

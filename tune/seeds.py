@@ -7,9 +7,11 @@ Each seed is one `python -m tune.optimize --out DIR/seedN --seed N` run with the
 (evaluation included: DIR/seedN/evaluation.csv, `tune.evaluate`'s table). A finished seed is kept,
 a stopped one resumed: run the same command again after a crash or a Ctrl-C. Then DIR/seeds.csv
 and the printed table put each seed's tuned gains against the working paper gains on the paper's
-scenario, the held-out set and the partner range, with the checks the CPU default is held to:
+scenario, the held-out set, the partner range and its turning carries, with the checks the CPU
+default is held to:
 
-- RMS human force at least 50 % lower on the paper's scenario and held out, 30 % on the partners;
+- RMS human force at least 50 % lower on the paper's scenario and held out, 30 % on the partners,
+  not higher through the partners' turns (tune.evaluate's `turning` group);
 - peak force not higher, balance deviation not worse, and no fall, in each group;
 - the platform still reconfigures after the stop: V at the end at most half of V while moving on
   the paper's scenario.
@@ -26,8 +28,10 @@ import time
 from typing import Any
 
 SEEDS = "seeds.json"  # the seeds and flags DIR was started with, and each call's wall time per seed
-GROUPS = ("paper", "held_out", "partners")
-FORCE_CUT = {"paper": 0.5, "held_out": 0.5, "partners": 0.3}  # the RMS force saving asked of each group
+GROUPS = ("paper", "held_out", "partners", "turning")
+# the RMS force saving asked of each group (turning: none asked, only not more force; its other
+# checks, no fall above all, are the others')
+FORCE_CUT = {"paper": 0.5, "held_out": 0.5, "partners": 0.3, "turning": 0.0}
 V_RATIO = 0.5  # V at the end over V while moving, on the paper's scenario
 
 
@@ -161,7 +165,7 @@ def format_table(df) -> str:
         v = f"{r['v_ratio_tuned']:8.3f}" if r["group"] == "paper" else f"{'':8}"
         lines.append(
             f"{r['seed']:>4} {r['group']:<9} {r['scenarios']:>2} {r['force_rms_paper']:9.2f} {r['force_rms_tuned']:7.2f} "
-            f"{-100 * r['force_cut']:+6.0f}% {-100 * FORCE_CUT[r['group']]:+5.0f}% "
+            f"{-100 * r['force_cut']:+6.0f}% {0.0 - 100 * FORCE_CUT[r['group']]:+5.0f}% "
             f"{r['peak_paper']:6.1f}/{r['peak_tuned']:<6.1f} {r['balance_paper']:6.4f}/{r['balance_tuned']:<6.4f} "
             f"{r['falls_paper']:>4}/{r['falls_tuned']:<4} {v}  {mark(r['ok'])}{' (' + ', '.join(failed) + ')' if failed else ''}")
     met = sorted({r["seed"] for r in df.to_dict("records")} - {r["seed"] for r in df.to_dict("records") if not r["ok"]})

@@ -29,7 +29,8 @@ def _parse(argv):
     ap.add_argument("--engine", default="auto", choices=("auto", "mjx", "c"),
                     help="physics engine (default: mjx on a GPU, MuJoCo's C engine on a CPU)")
     ap.add_argument("--decimation", type=int, default=10, help="keep one sample every N steps (default 10)")
-    ap.add_argument("--horizon", type=float, default=None, help="simulate only the first SECONDS (default: all)")
+    ap.add_argument("--horizon", type=float, default=None,
+                    help="simulate only the first SECONDS (default, or past the scenario's end: the whole scenario)")
     ap.add_argument("--precision", default="float64", choices=("float32", "float64"))
     ap.add_argument("--no-animation", action="store_true", help="skip the GIFs (they take about a minute)")
     return ap.parse_args(argv)
