@@ -192,7 +192,7 @@ def partner_range(gravity: float) -> ScenarioSet:
     return stack(items, labels)
 
 
-TURNING_PREFIX = "turning:"  # a scenarios.names entry naming one of TURNING_GRID's carries
+TURNING_PREFIX = "turning:"  # a scenarios.names entry naming a turning_carry by its turning_label
 # Carries through a 90-degree turn (twmm_jax.turning): (object kg, speed m/s, impedance factor, turn s).
 # The partner range's masses and impedances at 0.3 m/s, 2.5 kg at 0.2 m/s, and the 2 kg carries again
 # with the turn over 3 s instead of 1.5.

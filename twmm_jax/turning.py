@@ -92,6 +92,17 @@ def roll_of(qpos):
     return np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
 
 
+def parse_span(text: str) -> tuple[float, float]:
+    """'7.2,7.3' -> (7.2, 7.3): two numbers FROM < TO, else a one-line ValueError naming the text."""
+    try:
+        span = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"--trace-span takes FROM,TO seconds, got {text!r}") from None
+    if len(span) != 2 or not span[0] < span[1]:
+        raise ValueError(f"--trace-span takes FROM,TO seconds with FROM < TO, got {text!r}")
+    return span
+
+
 def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, decimation: int = 10):
     """The grid's traces on one robot variant: (robot, carries, gain names, Trace with axes (gains, carries))."""
     import jax
@@ -172,7 +183,8 @@ def print_trace(robot, carries, gains, trace, name: str, gain: str, span: tuple[
         np.flatnonzero((tr["t"] >= span[0] - 1e-9) & (tr["t"] <= span[1] + 1e-9) & ~tr["fallen"])
     for i in picked:
         print(f"{tr['t'][i]:6.3f} {1e3 * contact[i, 0]:8.2f} {1e3 * contact[i, 1]:8.2f} {rates[i, 0]:7.2f} {rates[i, 1]:7.2f} "
-              f"{tr['ctrl'][i, 0]:9.1f} {tr['ctrl'][i, 1]:9.1f} {tr['q0'][i]:7.3f} {tr['q0_dot'][i]:7.2f} {tr['q0_cmd'][i]:7.3f} {tr['k'][i]:5.2f} "
+              f"{tr['ctrl'][i, 0]:9.1f} {tr['ctrl'][i, 1]:9.1f} {tr['q0'][i]:7.3f} {tr['q0_dot'][i]:7.2f} "
+              f"{tr['q0_cmd'][i]:7.3f} {tr['k'][i]:5.2f} "
               f"{tr['phi_dot'][i]:8.2f} {tr['f_hum'][i, 0]:7.1f} {tr['f_hum'][i, 1]:7.1f} {tr['x_err'][i, 1]:8.3f} "
               f"{int(tr['fallen'][i])}")
 
@@ -194,14 +206,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         overrides = parse_overrides(args.set)
-        span = None if args.trace_span is None else tuple(float(x) for x in args.trace_span.split(","))
-        if span is not None and (len(span) != 2 or not span[0] < span[1]):
-            raise ValueError(f"--trace-span takes FROM,TO seconds with FROM < TO, got {args.trace_span!r}")
+        span = None if args.trace_span is None else parse_span(args.trace_span)
         if args.decimation < 1:
             raise ValueError(f"--decimation must be a positive number of steps, got {args.decimation}")
     except ValueError as e:
-        msg = str(e) if "--" in str(e) else f"--trace-span takes FROM,TO seconds, got {args.trace_span!r}"
-        print(f"error: {msg}", file=sys.stderr)
+        print(f"error: {e}", file=sys.stderr)
         return 2
     from twmm_jax import scenarios as S
 
