@@ -25,7 +25,8 @@ from twmm_jax.control import params as P
 ITERATIONS, STARTS = 4, 2
 # every tunable parameter (the default set and the rest), as the suite's gradient fixture tunes them
 COMMON = ["--horizon", "0.3", "--figure-horizon", "0.3", "--starts", str(STARTS), "--precision", "float64",
-          "--budget", "0", "--scenarios.n_random", "1", "--evaluate.n_random", "1", "--no-progress",
+          "--budget", "0", "--scenarios.names", "paper", "--scenarios.n_random", "1", "--evaluate.n_random", "1",
+          "--no-progress",
           "--params", ",".join(P.TUNABLE)]
 TUNE = [sys.executable, "-m", "tune.optimize"]
 

@@ -52,7 +52,8 @@ def test_unknown_method_and_a_changed_configuration_are_errors(tmp_path, capsys)
 @pytest.mark.slow
 def test_black_box_pair_end_to_end_on_one_budget(tmp_path, capsys):
     out = tmp_path / "cmp"
-    flags = ["--horizon", "0.05", "--scenarios.n_random", "0", "--evaluate.n_random", "0", "--budget", "8",
+    flags = ["--horizon", "0.05", "--scenarios.names", "paper", "--scenarios.n_random", "0", "--evaluate.n_random", "0",
+             "--budget", "8",
              "--popsize", "4", "--no-progress"]
     assert CMP.main(["--out", str(out), "--methods", "cmaes,random", "--judge-horizon", "0.1", *flags]) == 0
     df = pd.read_csv(out / "compare.csv")
