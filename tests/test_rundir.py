@@ -137,10 +137,12 @@ def test_two_sweeps_on_one_directory_write_every_row_once(tmp_path):
     args = [sys.executable, "-m", "sweeps", "run", "--out", str(out), "--rows", "48", "--horizon", "0.1",
             "--chunk-size", "8", "--engine", "c", "--no-progress"]
     first = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    t0 = time.time()
+    deadline = time.monotonic() + 300  # a hang guard, not a speed: the child is killed, not left behind
     while not (out / rundir.LOCK).exists():  # the first holds the directory
         assert first.poll() is None, first.communicate()
-        assert time.time() - t0 < 300, "the first sweep never took its directory"  # a hang guard
+        if time.monotonic() > deadline:
+            first.kill()
+            pytest.fail(f"the first sweep never took its directory: {first.communicate()}")
         time.sleep(0.05)
     second = subprocess.run(args + ["--resume"], capture_output=True, text=True, timeout=300)
     _, err = first.communicate(timeout=600)

@@ -103,7 +103,7 @@ def parse_span(text: str) -> tuple[float, float]:
     return span
 
 
-def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, decimation: int = 10):
+def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, decimation: int | None = None):
     """The grid's traces on one robot variant: (robot, carries, gain names, Trace with axes (gains, carries))."""
     import jax
     import jax.numpy as jnp
@@ -117,6 +117,7 @@ def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, d
     g = float(robot.geometry.gravity)
     carries = {S.turning_label(*c): S.turning_carry(*c, g) for c in S.TURNING_GRID}
     gains = gain_sets(tuned_path, overrides)
+    decimation = decimation or sim.DECIMATION
     n = max(sim.n_steps_for(robot, human.duration(s), decimation) for s in carries.values())
     stack = lambda trees: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *trees)  # noqa: E731
     loop = c_loop.make_batch_rollout(robot, n, decimation)
@@ -201,13 +202,14 @@ def main(argv=None) -> int:
                     help="print the traced carry's every row from FROM to TO s instead (with --decimation 1: every step)")
     ap.add_argument("--set", action="append", default=[], metavar="PARAM=VALUE",
                     help="lay this value over every gain set (repeatable), e.g. --set follow_m=1e6")
-    ap.add_argument("--decimation", type=int, default=10, help="simulation steps between trace rows (1 ms each; default 10)")
+    ap.add_argument("--decimation", type=int, default=None,
+                    help="simulation steps between trace rows (1 ms each; default sim.DECIMATION, 10)")
     ap.add_argument("--out", default=None, help="write the table as CSV here")
     args = ap.parse_args(argv)
     try:
         overrides = parse_overrides(args.set)
         span = None if args.trace_span is None else parse_span(args.trace_span)
-        if args.decimation < 1:
+        if args.decimation is not None and args.decimation < 1:
             raise ValueError(f"--decimation must be a positive number of steps, got {args.decimation}")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
