@@ -160,8 +160,38 @@ def test_unlimited_actuators_are_never_clipped(robot):
     np.testing.assert_array_equal(np.asarray(controller_lib.saturate(tau, plant.ctrl_low, plant.ctrl_high)), np.asarray(tau))
 
 
+def test_turn_limit_bounds_eq_34_on_unlimited_wheels_only(robot):
+    """Design.turn_limit: 'auto' bounds |phi''_ref| at UNLIMITED_WHEELS_TURN_LIMIT on the ideal robot
+    (no torque limit) and not at all on the modelled one; a number is that bound everywhere, inf is
+    eq. (34) as printed; within the bound phi''_ref is eq. (34)'s own value."""
+    ideal = controller_lib.plant_from_robot(rb.load(variant="ideal"))
+    modelled = controller_lib.plant_from_robot(robot)
+    auto = controller_lib.Design()
+    assert controller_lib.turn_limit_for(ideal, auto) == controller_lib.UNLIMITED_WHEELS_TURN_LIMIT
+    assert controller_lib.turn_limit_for(modelled, auto) == float("inf")
+    for plant in (ideal, modelled):
+        assert controller_lib.turn_limit_for(plant, controller_lib.Design(turn_limit=7.5)) == 7.5
+    # the stop's reconfiguration with Table IV's K_p^phi far past the bound, and a small demand within it
+    s = _sensors(robot, 0.0)
+    q, qd, g = rb.chain_angles(s), rb.chain_rates(s), robot.geometry
+    q = q.at[5].add(0.4)  # joint 5 turned: dV/dq5 away from 0
+
+    def phi_dd(config_kp, limit):
+        params = P.as_arrays(P.TABLE_IV._replace(config_kp=config_kp))
+        return float(base.reference(g, params, q, qd, s.wheel_dot + s.q0_dot, s.phi_dot, jnp.zeros(4), jnp.zeros(3),
+                                    jnp.zeros(4), turn_limit=limit).phi_dd_ref)
+
+    literal = phi_dd(1.0e8, float("inf"))
+    assert abs(literal) > 10 * controller_lib.UNLIMITED_WHEELS_TURN_LIMIT
+    assert phi_dd(1.0e8, 20.0) == pytest.approx(np.sign(literal) * 20.0)
+    small = phi_dd(1.0, float("inf"))
+    assert 0 < abs(small) < 20.0 and phi_dd(1.0, 20.0) == small
+
+
 @pytest.mark.parametrize("field,bad,match", [("manipulability", "root", "manipulability reading 'root'"),
-                                             ("saturation", "none", "unknown saturation 'none'")])
+                                             ("saturation", "none", "unknown saturation 'none'"),
+                                             ("turn_limit", -1.0, "turn_limit must be 'auto', inf or a positive"),
+                                             ("turn_limit", "big", "turn_limit must be 'auto', inf or a positive")])
 def test_bad_design_is_a_one_line_error(robot, field, bad, match):
     with pytest.raises(ValueError, match=match) as e:
         controller_lib.make(robot, controller_lib.Design(**{field: bad}))

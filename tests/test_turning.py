@@ -1,11 +1,35 @@
 """turning.py: the wheels' floor contact read from a qpos (against
-mj_forward's contacts), the roll of the body, and bad input answered by a one-line error."""
+mj_forward's contacts), the roll of the body, and bad input answered by a one-line error; the
+controller's turn bound (Design.turn_limit) on a carry that diverges without it."""
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
-from twmm_jax import sim
+from twmm_jax import c_loop, sim
+from twmm_jax import robot as rb
+from twmm_jax import scenarios as S
 from twmm_jax import turning as TU
+from twmm_jax.control import controller as ctl
+from twmm_jax.control import params as P
+
+
+def test_the_turn_bound_keeps_the_ideal_robot_from_diverging():
+    """Table IV's gains through the stiff partner's 0.5 kg turn on the ideal robot: with eq. (34) as
+    printed (turn_limit inf) the stop's flip of k asks for a turn no wheel can make without lifting,
+    and the simulation diverges (NaN) near 7.1 s; with the default bound it carries on, upright, to 8 s."""
+    robot = rb.load(variant="ideal")
+    sc = S.named("turning:0.5kg-x2.0-0.30", float(robot.geometry.gravity))
+    n = sim.n_steps_for(robot, 8.0)
+    one = lambda tree: jax.tree.map(lambda x: jnp.asarray(x)[None], tree)  # noqa: E731
+    out = {}
+    for limit in (float("inf"), "auto"):
+        run = c_loop.make_batch_rollout(robot, n, controller=ctl.make(robot, ctl.Design(turn_limit=limit)))
+        out[limit] = jax.tree.map(lambda x: np.asarray(x)[0], run(one(P.as_arrays(P.TABLE_IV)), one(sc)))
+    assert out[float("inf")].diverged[-1]
+    assert not out["auto"].fallen.any()
+    assert np.all(np.isfinite(out["auto"].qpos))
 
 
 def test_wheel_contacts_at_rest_and_lifted(robot):
@@ -37,6 +61,8 @@ def test_roll_of_a_body_turned_about_its_x_axis():
     (["--trace-span", "2,1"], "--trace-span takes FROM,TO seconds with FROM < TO, got '2,1'"),
     (["--trace-span", "a,b"], "--trace-span takes FROM,TO seconds, got 'a,b'"),
     (["--decimation", "0"], "--decimation must be a positive number of steps, got 0"),
+    (["--turn-limit", "0"], "--turn-limit takes auto, inf or positive numbers (rad/s^2), comma-separated, got '0'"),
+    (["--turn-limit", "20,x"], "--turn-limit takes auto, inf or positive numbers"),
 ])
 def test_bad_input_is_one_line(capsys, argv, message):
     assert TU.main(argv) == 2

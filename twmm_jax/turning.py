@@ -2,9 +2,10 @@
 
     python -m twmm_jax.turning                         # the grid below, both robot variants
     python -m twmm_jax.turning --variant ideal --trace 2.0kg-x2.0-0.30   # one carry's failure, row by row
-    python -m twmm_jax.turning --variant ideal --decimation 1 --trace 1.0kg-x2.0-0.30 --trace-gains table_iv \
-        --trace-span 7.215,7.27                        # every 1 ms step of a divergence
+    python -m twmm_jax.turning --variant ideal --turn-limit inf --decimation 1 --trace 1.0kg-x2.0-0.30 \
+        --trace-gains table_iv --trace-span 7.17,7.27  # every 1 ms step of a divergence (eq. 34 as printed)
     python -m twmm_jax.turning --variant ideal --set follow_m=1e6   # every gain set with a value changed
+    python -m twmm_jax.turning --turn-limit inf,50,20,10 --out docs/turning_limits.csv   # the turn's bound
 
 Each carry: at rest 1 s, speed up over 1 s to `speed` along W X, 1.5 s on, turn to W Y over
 `turn` s, 1 s on, stop over 1 s, hold 3 s; the partner's impedance a factor of Tsuji's, the object
@@ -19,7 +20,10 @@ Per carry and gain set: the fall (time), the simulation's divergence, the RMS an
 force, the largest lateral reach of the arm (x_err along Sigma_R Y), the first moment a wheel
 left the floor (no contact at a trace row, mj_forward on its qpos) and the largest roll of the
 body. `--trace NAME` prints that carry's rows around its first lift-off or fall: the wheels'
-contact depth, rates and torques, the pitch, its rate and its command, k and the human force.
+contact depth, rates and torques, the pitch, its rate and its command, the object's speed as the
+controller estimates it, k, V, the human force and the body's roll. `--turn-limit` sets the
+controller's bound on the turn's acceleration reference (controller.Design.turn_limit; inf: eq. 34
+as printed), one grid per value.
 """
 from __future__ import annotations
 
@@ -103,29 +107,47 @@ def parse_span(text: str) -> tuple[float, float]:
     return span
 
 
-def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, decimation: int | None = None):
-    """The grid's traces on one robot variant: (robot, carries, gain names, Trace with axes (gains, carries))."""
+def parse_limits(text: str) -> list:
+    """'auto,inf,20' -> ['auto', inf, 20.0]: each 'auto' (controller.Design's default), inf or a
+    positive number of rad/s^2, else a one-line ValueError naming the text."""
+    def one(x):
+        return "auto" if x.strip() == "auto" else float(x)
+    try:
+        limits = [one(x) for x in text.split(",")]
+    except ValueError:
+        limits = []
+    if not limits or any(v != "auto" and not v > 0 for v in limits):
+        raise ValueError(f"--turn-limit takes auto, inf or positive numbers (rad/s^2), comma-separated, got {text!r}")
+    return limits
+
+
+def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, decimation: int | None = None,
+        turn_limit: float | str = "auto"):
+    """The grid's traces on one robot variant: (robot, carries, gain names, Trace with axes (gains,
+    carries), the bound on |phi''_ref| the controller used). turn_limit: controller.Design.turn_limit."""
     import jax
     import jax.numpy as jnp
 
     from twmm_jax import c_loop, human, sim
     from twmm_jax import robot as rb
     from twmm_jax import scenarios as S
+    from twmm_jax.control import controller as ctl
     from twmm_jax.control import params as P
 
     robot = rb.load(variant=variant)
+    design = ctl.Design(turn_limit=turn_limit)
     g = float(robot.geometry.gravity)
     carries = {S.turning_label(*c): S.turning_carry(*c, g) for c in S.TURNING_GRID}
     gains = gain_sets(tuned_path, overrides)
     decimation = decimation or sim.DECIMATION
     n = max(sim.n_steps_for(robot, human.duration(s), decimation) for s in carries.values())
     stack = lambda trees: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *trees)  # noqa: E731
-    loop = c_loop.make_batch_rollout(robot, n, decimation)
+    loop = c_loop.make_batch_rollout(robot, n, decimation, controller=ctl.make(robot, design))
     trace = c_loop.over_set(loop, stack([P.as_arrays(p) for p in gains.values()]), stack(list(carries.values())))
-    return robot, carries, list(gains), trace
+    return robot, carries, list(gains), trace, ctl.turn_limit_for(ctl.plant_from_robot(robot), design)
 
 
-def table(robot, variant, carries, gains, trace, dt):
+def table(robot, variant, carries, gains, trace, dt, turn_limit: float):
     import numpy as np
 
     from twmm_jax import human
@@ -141,7 +163,7 @@ def table(robot, variant, carries, gains, trace, dt):
             contact = wheel_contacts(robot, tr["qpos"])
             lifted = np.isnan(contact).any(axis=1) & upright
             rows.append({
-                "variant": variant, "gains": gname, "carry": cname,
+                "variant": variant, "turn_limit": turn_limit, "gains": gname, "carry": cname,
                 "fell_at": float(tr["t"][np.argmax(fell)]) if fell.any() else None,
                 "diverged": bool(tr["diverged"].any()),
                 "force_rms": float(np.sqrt(np.mean(f[upright] ** 2))) if upright.any() else float("nan"),
@@ -155,12 +177,27 @@ def table(robot, variant, carries, gains, trace, dt):
 
 def format_rows(rows) -> str:
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-    out = [f"{'variant':<9}{'gains':<10}{'carry':<22}{'fell at s':>10}{'diverged':>9}{'RMS N':>8}{'peak N':>8}"
+    out = [f"{'variant':<9}{'turn lim':>8}  {'gains':<10}{'carry':<22}{'fell at s':>10}{'diverged':>9}{'RMS N':>8}{'peak N':>8}"
            f"{'reach y m':>10}{'wheel off s':>12}{'roll rad':>9}"]
     for r in rows:
-        out.append(f"{r['variant']:<9}{r['gains']:<10}{r['carry']:<22}{fmt(r['fell_at']):>10}{str(r['diverged']):>9}"
+        out.append(f"{r['variant']:<9}{r['turn_limit']:8g}  {r['gains']:<10}{r['carry']:<22}{fmt(r['fell_at']):>10}{str(r['diverged']):>9}"
                    f"{r['force_rms']:8.1f}{r['force_peak']:8.1f}{r['reach_y_max']:10.3f}{fmt(r['wheel_lift_at']):>12}"
                    f"{r['roll_max']:9.4f}")
+    return "\n".join(out)
+
+
+def format_summary(rows) -> str:
+    """Per robot variant, turn bound and gain set: the carries, falls, divergences and lift-offs."""
+    groups: dict = {}
+    for r in rows:
+        g = groups.setdefault((r["variant"], r["turn_limit"], r["gains"]), [0, 0, 0, 0])
+        g[0] += 1
+        g[1] += r["fell_at"] is not None
+        g[2] += r["diverged"]
+        g[3] += r["wheel_lift_at"] is not None
+    out = [f"{'variant':<9}{'turn lim':>8}  {'gains':<10}{'carries':>8}{'falls':>6}{'diverged':>9}{'a wheel off':>12}"]
+    for (variant, limit, gains), (n, falls, div, lifts) in groups.items():
+        out.append(f"{variant:<9}{limit:8g}  {gains:<10}{n:8d}{falls:6d}{div:9d}{lifts:12d}")
     return "\n".join(out)
 
 
@@ -176,18 +213,20 @@ def print_trace(robot, carries, gains, trace, name: str, gain: str, span: tuple[
     event = int(np.argmax(lifted)) if lifted.any() else int(np.argmax(tr["fallen"])) if tr["fallen"].any() else len(tr["t"]) - 1
     dt = float(tr["t"][1] - tr["t"][0])
     rates = np.gradient(tr["qpos"][:, 7:9], dt, axis=0)
+    roll = roll_of(tr["qpos"])
     print(f"{name} with the {gain} gains: rows around {'the first wheel lift-off' if lifted.any() else 'the fall'} "
           f"(contact depth mm; nan: the wheel is off the floor)")
     print(f"{'t':>6} {'depth r':>8} {'depth l':>8} {'rate r':>7} {'rate l':>7} {'torque r':>9} {'torque l':>9} "
-          f"{'q0':>7} {'q0_dot':>7} {'q0_cmd':>7} {'k':>5} {'phi_dot':>8} {'F_x':>7} {'F_y':>7} {'reach y':>8} fell")
+          f"{'q0':>7} {'q0_dot':>7} {'q0_cmd':>7} {'v_obj':>6} {'k':>5} {'V':>8} {'phi_dot':>8} {'F_x':>7} {'F_y':>7} "
+          f"{'reach y':>8} {'roll':>6} fell")
     picked = range(max(0, event - 60), min(len(tr["t"]), event + 60), 5) if span is None else \
         np.flatnonzero((tr["t"] >= span[0] - 1e-9) & (tr["t"] <= span[1] + 1e-9) & ~tr["fallen"])
     for i in picked:
         print(f"{tr['t'][i]:6.3f} {1e3 * contact[i, 0]:8.2f} {1e3 * contact[i, 1]:8.2f} {rates[i, 0]:7.2f} {rates[i, 1]:7.2f} "
               f"{tr['ctrl'][i, 0]:9.1f} {tr['ctrl'][i, 1]:9.1f} {tr['q0'][i]:7.3f} {tr['q0_dot'][i]:7.2f} "
-              f"{tr['q0_cmd'][i]:7.3f} {tr['k'][i]:5.2f} "
+              f"{tr['q0_cmd'][i]:7.3f} {tr['v_obj'][i]:6.3f} {tr['k'][i]:5.2f} {tr['manipulability'][i]:8.2e} "
               f"{tr['phi_dot'][i]:8.2f} {tr['f_hum'][i, 0]:7.1f} {tr['f_hum'][i, 1]:7.1f} {tr['x_err'][i, 1]:8.3f} "
-              f"{int(tr['fallen'][i])}")
+              f"{roll[i]:6.3f} {int(tr['fallen'][i])}")
 
 
 def main(argv=None) -> int:
@@ -204,11 +243,15 @@ def main(argv=None) -> int:
                     help="lay this value over every gain set (repeatable), e.g. --set follow_m=1e6")
     ap.add_argument("--decimation", type=int, default=None,
                     help="simulation steps between trace rows (1 ms each; default sim.DECIMATION, 10)")
+    ap.add_argument("--turn-limit", default="auto", metavar="L[,L...]",
+                    help="the controller's bound on |phi''_ref|: auto (the default: controller.Design's), inf "
+                         "(eq. 34 as printed) or rad/s^2; several: one grid each")
     ap.add_argument("--out", default=None, help="write the table as CSV here")
     args = ap.parse_args(argv)
     try:
         overrides = parse_overrides(args.set)
         span = None if args.trace_span is None else parse_span(args.trace_span)
+        limits = parse_limits(args.turn_limit)
         if args.decimation is not None and args.decimation < 1:
             raise ValueError(f"--decimation must be a positive number of steps, got {args.decimation}")
     except ValueError as e:
@@ -228,15 +271,18 @@ def main(argv=None) -> int:
 
     precision.set_precision("float64")
     rows = []
-    for variant in (("modelled", "ideal") if args.variant == "both" else (args.variant,)):
-        t0 = time.perf_counter()
-        robot, carries, gains, trace = run(variant, tuned, overrides, args.decimation)
-        rows += table(robot, variant, carries, gains, trace, robot.dt)
-        print(f"{variant}: {len(gains)} gain sets x {len(carries)} carries in {time.perf_counter() - t0:.0f} s",
-              file=sys.stderr)
-        if args.trace:
-            print_trace(robot, carries, gains, trace, args.trace, args.trace_gains, span)
+    for limit in limits:
+        for variant in (("modelled", "ideal") if args.variant == "both" else (args.variant,)):
+            t0 = time.perf_counter()
+            robot, carries, gains, trace, bound = run(variant, tuned, overrides, args.decimation, limit)
+            rows += table(robot, variant, carries, gains, trace, robot.dt, bound)
+            print(f"{variant}: {len(gains)} gain sets x {len(carries)} carries in {time.perf_counter() - t0:.0f} s",
+                  file=sys.stderr)
+            if args.trace:
+                print_trace(robot, carries, gains, trace, args.trace, args.trace_gains, span)
     print(format_rows(rows))
+    print()
+    print(format_summary(rows))
     if args.out:
         import pandas as pd
 

@@ -42,6 +42,13 @@ def configuration_acceleration(params: Params, k: jax.Array, dv_dq5: jax.Array, 
     return k * params.config_kp * dv_dq5 - params.config_kv * phi_dot
 
 
+def limit_turn(phi_dd: jax.Array, turn_limit: float) -> jax.Array:
+    """phi''_ref within +-turn_limit (controller.Design.turn_limit); inf: unchanged, eq. (34) as printed."""
+    if turn_limit == float("inf"):
+        return phi_dd
+    return jnp.clip(phi_dd, -turn_limit, turn_limit)
+
+
 def human_yaw_torque(geom: K.Geometry, q: jax.Array, f_hum: jax.Array) -> jax.Array:
     """The RTOB's human force's moment about the platform's vertical axis, N m: (x_3rd x F_hum)_z
     in Sigma_R, the force acting at the control point (the passive wrist passes no yaw moment)."""
@@ -87,6 +94,7 @@ def reference(
     f_hum: jax.Array,
     arm_qdd: jax.Array,
     reading: str = "det",
+    turn_limit: float = float("inf"),
 ) -> BaseReference:
     """Wheel acceleration references, eqs. (33)-(38).
 
@@ -100,6 +108,7 @@ def reference(
       f_hum: (3,) the RTOB's human force at the control point (object's weight taken out), N.
       arm_qdd: (4,) the arm's q1''..q4'' references.
       reading: the reading of V in eq. (33), 'det' (as printed) or 'sqrt' (kinematics.manipulability).
+      turn_limit: the bound on |phi''_ref|, rad/s^2 (controller.Design.turn_limit); inf: eq. (34) as printed.
     """
     c = K.chain(geom, q)  # one evaluation of the chain for every quantity below
     q = c.q
@@ -113,6 +122,7 @@ def reference(
     v_man = K.manipulability(geom, l1, l2, q[1], q[5], reading)
     dv = K.manipulability_grad_q5(geom, l1, l2, q[1], q[5], reading)
     phi_dd = configuration_acceleration(params, k, dv, phi_dot) + yaw_following(params, human_yaw_torque(geom, c, f_hum))
+    phi_dd = limit_turn(phi_dd, turn_limit)
 
     # body stabilisation, eqs. (36)-(38), on the pendulum evaluated where the robot is
     l_g, q_g = K.second_pendulum(geom, c)

@@ -31,6 +31,13 @@ class Plant(NamedTuple):
 
 
 SATURATIONS = ("balance_first", "per_joint")
+# The bound on |phi''_ref| that Design.turn_limit = "auto" sets where the wheels have no torque limit
+# (the ideal robot), rad/s^2: of the values `python -m twmm_jax.turning --turn-limit inf,50,20,10` tries
+# there, the one at which Table IV's gains neither diverge nor fall more often (the working and tuned
+# gains fare the same at each; docs/fidelity.md, "What diverged on the ideal robot, and the turn bound").
+# Where the wheels are limited, "auto" adds no bound: the limit and the balance-first saturation
+# already bound the turn, and the modelled robot's results are those without this design choice.
+UNLIMITED_WHEELS_TURN_LIMIT = 20.0
 
 
 class Design(NamedTuple):
@@ -43,10 +50,17 @@ class Design(NamedTuple):
       (balance, eq. 38) torque is kept where it fits and the differential (turn, eq. 34) torque gets
       what is left, as a balancing robot must; 'per_joint': each torque clipped on its own (a
       saturated turn then takes the balance with it). The arm's torques are clipped per joint.
+    turn_limit: the bound on |phi''_ref|, the platform's yaw acceleration reference of eq. (34) (with
+      the yaw following), rad/s^2; inf: eq. (34) as printed, unbounded; 'auto' (the default):
+      UNLIMITED_WHEELS_TURN_LIMIT where the wheels have no torque limit, else inf (turn_limit_for).
+      Not in the paper, whose robot bounds the turn by its wheels' torque limit: without one (the
+      ideal robot) a flip of k near v_a asks for hundreds of rad/s^2, lifts a wheel and ends in a
+      divergence (docs/fidelity.md, "What diverged on the ideal robot, and the turn bound").
     """
 
     manipulability: str = "det"
     saturation: str = "balance_first"
+    turn_limit: float | str = "auto"
 
 
 def check_design(design: Design) -> Design:
@@ -56,7 +70,18 @@ def check_design(design: Design) -> Design:
                          f"known: {', '.join(K.MANIPULABILITY_READINGS)}")
     if design.saturation not in SATURATIONS:
         raise ValueError(f"unknown saturation {design.saturation!r}; known: {', '.join(SATURATIONS)}")
+    limit = design.turn_limit
+    if limit != "auto" and (isinstance(limit, bool) or not isinstance(limit, (int, float)) or not limit > 0):
+        raise ValueError(f"turn_limit must be 'auto', inf or a positive number of rad/s^2, got {limit!r}")
     return design
+
+
+def turn_limit_for(plant: "Plant", design: Design) -> float:
+    """The bound on |phi''_ref| that `design` sets on `plant`, rad/s^2 (Design.turn_limit)."""
+    if design.turn_limit != "auto":
+        return float(design.turn_limit)
+    unlimited = bool(np.all(np.isinf(np.asarray(plant.ctrl_high)[:2])))
+    return UNLIMITED_WHEELS_TURN_LIMIT if unlimited else float("inf")
 
 
 def saturate(tau: jax.Array, low: jax.Array, high: jax.Array, mode: str = "balance_first") -> jax.Array:
@@ -210,7 +235,7 @@ def _step(plant: Plant, design: Design, params: Params, state: ControllerState, 
 
     arm_ref = arm.reference(geom, params, c, qd, f_hat, state.x_rest)
     base_ref = base.reference(geom, params, c, qd, wheel, s.phi_dot, load, f_hat, arm_ref.qdd_ref,
-                              design.manipulability)
+                              design.manipulability, turn_limit_for(plant, design))
 
     # disturbance observer -> torques
     dob, tau_dis = observers.dob_update(state.dob, state.tau, rates, jn, params.g_dob, plant.dt)
