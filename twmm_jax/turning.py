@@ -229,6 +229,14 @@ def print_trace(robot, carries, gains, trace, name: str, gain: str, span: tuple[
               f"{roll[i]:6.3f} {int(tr['fallen'][i])}")
 
 
+def write_csv(rows, path) -> None:
+    """The table's rows as CSV at `path`, said on stderr."""
+    import pandas as pd
+
+    pd.DataFrame(rows).to_csv(path, index=False)
+    print(f"wrote {path}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m twmm_jax.turning", description=__doc__.splitlines()[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -284,10 +292,7 @@ def main(argv=None) -> int:
     print()
     print(format_summary(rows))
     if args.out:
-        import pandas as pd
-
-        pd.DataFrame(rows).to_csv(args.out, index=False)
-        print(f"wrote {args.out}", file=sys.stderr)
+        write_csv(rows, args.out)
     return 0
 
 

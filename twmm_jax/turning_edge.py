@@ -22,7 +22,7 @@ import pathlib
 import sys
 import time
 
-from twmm_jax.turning import TUNED, gain_sets
+from twmm_jax.turning import TUNED, gain_sets, write_csv
 
 EDGE_MASSES = (1.0, 2.0, 2.5, 3.0, 4.0, 5.0)
 EDGE_SPEEDS = (0.2, 0.3, 0.4, 0.45)
@@ -169,10 +169,7 @@ def main(argv=None) -> int:
     print()
     print(format_edge(edge(rows)))
     if args.out:
-        import pandas as pd
-
-        pd.DataFrame(rows).to_csv(args.out, index=False)
-        print(f"wrote {args.out}", file=sys.stderr)
+        write_csv(rows, args.out)
     return 0
 
 
