@@ -18,7 +18,8 @@ on them too (its `turning` group).
 
 Per carry and gain set: the fall (time), the simulation's divergence, the RMS and peak human
 force, the largest lateral reach of the arm (x_err along Sigma_R Y), the first moment a wheel
-left the floor (no contact at a trace row, mj_forward on its qpos) and the largest roll of the
+left the floor (no contact at a trace row, mj_forward on its qpos), the time both wheels were off
+the floor at once (trace rows of no contact, times their spacing) and the largest roll of the
 body. `--trace NAME` prints that carry's rows around its first lift-off or fall: the wheels'
 contact depth, rates and torques, the pitch, its rate and its command, the object's speed as the
 controller estimates it, k, V, the human force and the body's roll. `--turn-limit` sets the
@@ -162,6 +163,8 @@ def table(robot, variant, carries, gains, trace, dt, turn_limit: float):
             f = np.linalg.norm(tr["f_hum"][:, :2], axis=1)
             contact = wheel_contacts(robot, tr["qpos"])
             lifted = np.isnan(contact).any(axis=1) & upright
+            airborne = np.isnan(contact).all(axis=1) & upright
+            row_dt = float(tr["t"][1] - tr["t"][0])
             rows.append({
                 "variant": variant, "turn_limit": turn_limit, "gains": gname, "carry": cname,
                 "fell_at": float(tr["t"][np.argmax(fell)]) if fell.any() else None,
@@ -170,6 +173,7 @@ def table(robot, variant, carries, gains, trace, dt, turn_limit: float):
                 "force_peak": float(f[upright].max()) if upright.any() else float("nan"),
                 "reach_y_max": float(np.abs(tr["x_err"][upright, 1]).max()) if upright.any() else float("nan"),
                 "wheel_lift_at": float(tr["t"][np.argmax(lifted)]) if lifted.any() else None,
+                "both_off_s": float(airborne.sum() * row_dt),
                 "roll_max": float(np.abs(roll_of(tr["qpos"][upright])).max()) if upright.any() else float("nan"),
             })
     return rows
@@ -178,10 +182,11 @@ def table(robot, variant, carries, gains, trace, dt, turn_limit: float):
 def format_rows(rows) -> str:
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     out = [f"{'variant':<9}{'turn lim':>8}  {'gains':<10}{'carry':<22}{'fell at s':>10}{'diverged':>9}{'RMS N':>8}{'peak N':>8}"
-           f"{'reach y m':>10}{'wheel off s':>12}{'roll rad':>9}"]
+           f"{'reach y m':>10}{'wheel off s':>12}{'both off s':>11}{'roll rad':>9}"]
     for r in rows:
         out.append(f"{r['variant']:<9}{r['turn_limit']:8g}  {r['gains']:<10}{r['carry']:<22}{fmt(r['fell_at']):>10}{str(r['diverged']):>9}"
                    f"{r['force_rms']:8.1f}{r['force_peak']:8.1f}{r['reach_y_max']:10.3f}{fmt(r['wheel_lift_at']):>12}"
+                   f"{r['both_off_s']:11.2f}"
                    f"{r['roll_max']:9.4f}")
     return "\n".join(out)
 
