@@ -2,7 +2,7 @@
 compilation (every mistake a one-line ValueError naming the key or value).
 
     [tune]
-    method = "gradient"          # gradient | cmaes | random
+    method = "gradient"          # gradient | cmaes | random | hybrid (CMA-ES + windowed gradient steps)
     params = ["wheel_kp", ...]   # what is tuned (default: Table IV's gains, v_a and alpha)
     base = "paper"               # the untuned fields and the start: "paper" or "table-iv"
     optimizer = "adam"           # any of OPTIMIZERS, wrapped in global-norm clipping
@@ -24,6 +24,8 @@ compilation (every mistake a one-line ValueError naming the key or value).
     truncate_every = 0           # stop gradients through the state every N trace rows (0: never)
     deterministic = false        # XLA's deterministic GPU kernels: the same run gives the same bits (cost: docs/gpu.md)
     streams = 1                  # cmaes / random on a CPU: processes a generation's rollouts run in at once
+    window = 1.0                 # hybrid: s of each window of the windowed gradient (twmm_jax.windows)
+    refine_steps = 1             # hybrid: optimiser steps along it on each generation's best candidate
 
     [bounds]                     # per tuned parameter, [low, high] (default: DEFAULT_BOUNDS)
     wheel_kp = [90.0, 9000.0]
@@ -57,7 +59,7 @@ from twmm_jax import scenarios as S
 from twmm_jax.control import controller as ctl
 from twmm_jax.control import params as P
 
-METHODS = ("gradient", "cmaes", "random")
+METHODS = ("gradient", "cmaes", "random", "hybrid")
 OPTIMIZERS = ("adam", "adamw", "adabelief", "lion", "rmsprop", "sgd", "nadam", "lamb")
 SCHEDULES = ("constant", "cosine")
 DEFAULT_PARAMS = P.DEFAULT_TUNED  # every tunable gain (params.py says why)
@@ -84,7 +86,7 @@ TUNE_DEFAULTS: dict[str, Any] = {
     "learning_rate": 0.05, "schedule": "cosine", "clip_norm": 1.0, "iterations": 40, "starts": 8,
     "start_spread": 0.3, "seed": 0, "horizon": 0.0, "figure_horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0, "popsize": 0,
     "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
-    "deterministic": False, "streams": 1,
+    "deterministic": False, "streams": 1, "window": 1.0, "refine_steps": 1,
 }
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
@@ -206,7 +208,8 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     _number(t, "start_spread", positive=False)
     _number(t, "horizon", positive=False)
     _number(t, "figure_horizon", positive=False)
-    for key in ("iterations", "starts", "checkpoint_every", "streams"):
+    _number(t, "window", positive=True)
+    for key in ("iterations", "starts", "checkpoint_every", "streams", "refine_steps"):
         if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 1:
             raise ValueError(f"tune.{key} must be a positive integer, got {t[key]!r}")
     if not isinstance(t["deterministic"], bool):
@@ -217,8 +220,8 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     if t["streams"] > 1 and t["method"] == "gradient":
         raise ValueError(f"tune.streams = {t['streams']} splits the forward rollouts of cmaes and random; "
                          f"the gradient method runs one process: leave it 1")
-    if t["popsize"] == 1 and t["method"] == "cmaes":
-        raise ValueError("tune.popsize must be at least 2 for cmaes (it ranks candidates), got 1")
+    if t["popsize"] == 1 and t["method"] in ("cmaes", "hybrid"):
+        raise ValueError(f"tune.popsize must be at least 2 for {t['method']} (it ranks candidates), got 1")
     names = t["params"]
     if isinstance(names, str):
         names = [n for n in names.split(",") if n]

@@ -1,11 +1,12 @@
 """The search methods over z: optax gradient descent from a population of starts (vmapped and
-sharded over devices), and two black-box baselines with the same rollout budget: CMA-ES (the
-`cma` package) and uniform random search in the bounds. Each advances one iteration at a time
-from a state that pickles, so a run can stop and resume anywhere between iterations."""
+sharded over devices), two black-box baselines with the same rollout budget: CMA-ES (the `cma`
+package) and uniform random search in the bounds, and a hybrid of CMA-ES with windowed gradient
+steps on each generation's best candidate. Each advances one iteration at a time from a state
+that pickles, so a run can stop and resume anywhere between iterations."""
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -153,6 +154,112 @@ class CMAES(_BlackBox):
         return {"es": es}, z, loss, aux, gnorm, finite
 
 
+class WindowedStep(NamedTuple):
+    """What the hybrid's refinement of one candidate found (its last gradient's)."""
+
+    z: np.ndarray  # the candidate after the optimiser's steps
+    loss: float  # the whole task's loss at the last point differentiated (windows' rows)
+    grad: np.ndarray  # its windowed gradient in z
+    finite: bool  # some window of some scenario was kept: grad is finite
+    windows: int  # windows differentiated (scenarios x windows)
+    dropped: int  # of them left out (fallen, before a fall, or not finite)
+
+
+def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None):
+    """z -> (loss, grad, finite, windows, dropped): the windowed gradient (twmm_jax.windows) of the
+    problem's loss over its training set in windows of tune.window s, on MJX, each length bucket's
+    scenarios in one jitted program from the states its own forward reached; the gradient the mean
+    over the scenarios with a kept window (as grad.combine takes it over buckets)."""
+    from twmm_jax import cost, sim
+    from twmm_jax import robot as rb
+    from twmm_jax import windows as W
+    from twmm_jax.control import controller as ctl
+
+    robot = robot or rb.load()
+    t = cfg["tune"]
+    rows = max(1, round(t["window"] / (robot.dt * sim.DECIMATION)))
+    transform = lambda z: PR.to_theta(problem, z)  # noqa: E731
+    parts = []
+    for idx, n_steps in problem.buckets:
+        win = W.make(robot, n_steps, min(rows * sim.DECIMATION, n_steps), problem.names,
+                     weights=cost.LossWeights(**cfg["weights"]), design=ctl.Design(**cfg["controller"]), transform=transform)
+        parts.append((np.asarray(idx), jax.jit(win.forward), jax.jit(win.gradient)))
+    scenarios, reference = problem.scenarios.scenarios, problem.reference
+    whole = len(parts) == 1
+
+    def part(tree, idx):
+        return tree if tree is None or whole else jax.tree.map(lambda a: jnp.asarray(a)[idx], tree)
+
+    def at(z: np.ndarray):
+        zj = jnp.asarray(z, jnp.result_type(float))
+        grads, oks, losses, sizes, windows, dropped = [], [], [], [], 0, 0
+        for idx, forward, gradient in parts:
+            sc = part(scenarios, idx)
+            g = jax.device_get(gradient(zj, problem.base, sc, forward(zj, problem.base, sc), part(reference, idx)))
+            ok = int(np.sum(np.any(np.asarray(g.window_kept), axis=1)))  # scenarios in the bucket's mean
+            grads.append(ok * np.asarray(g.grad))
+            oks.append(ok)
+            losses.append(len(idx) * float(g.loss))
+            sizes.append(len(idx))
+            windows, dropped = windows + int(g.windows), dropped + int(g.dropped)
+        grad = np.sum(grads, axis=0) / max(sum(oks), 1)
+        return sum(losses) / sum(sizes), grad, sum(oks) > 0, windows, dropped
+
+    return at
+
+
+class Hybrid(CMAES):
+    """CMA-ES whose every generation also sends its best candidate down the windowed gradient:
+    `refine_steps` steps of the configured optax optimiser (from a fresh state, the learning rate
+    constant, global-norm clipped) along twmm_jax.windows' gradient of the training set in windows
+    of `tune.window` s, each window started from the state the candidate's own forward reached
+    there (MJX), and injects the result into the next generation (pycma's `inject`), where CMA-ES
+    evaluates and ranks it with the others. The gradient's cost is not in the rollout budget:
+    compare it with CMA-ES alone at the same wall-clock (the history's elapsed_s)."""
+
+    name = "hybrid"
+
+    def __init__(self, problem: Problem, t: dict[str, Any], sharding=None, cfg: dict[str, Any] | None = None):
+        if cfg is None:
+            raise ValueError("the hybrid method needs the run's configuration (cfg=) for its windowed gradient")
+        super().__init__(problem, t, sharding, cfg)
+        self.windowed = windowed_gradient(problem, cfg)
+        self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), getattr(optax, t["optimizer"])(t["learning_rate"]))
+
+    def refine(self, z: np.ndarray) -> WindowedStep:
+        """z after refine_steps optimiser steps along the windowed gradient, stopping at the first
+        gradient no window gives finitely; with what the last finite gradient found (or, where the
+        first is not finite, that one: `finite` False and z unchanged)."""
+        zj = jnp.asarray(z, jnp.result_type(float))
+        opt_state = self.opt.init(zj)
+        found = None
+        for _ in range(self.t["refine_steps"]):
+            loss, grad, finite, windows, dropped = self.windowed(np.asarray(zj))
+            if not finite:
+                found = found or (loss, grad, False, windows, dropped)
+                break
+            found = (loss, grad, True, windows, dropped)
+            updates, opt_state = self.opt.update(jnp.asarray(grad, zj.dtype), opt_state, zj)
+            zj = optax.apply_updates(zj, updates)
+        return WindowedStep(np.asarray(zj), *found)
+
+    def advance(self, state: dict[str, Any]):
+        es = state["es"]
+        z = np.asarray(es.ask())
+        loss, aux, gnorm, finite = self.evaluate(z)
+        es.tell(list(z), [float(v) if np.isfinite(v) else 1e30 for v in loss])
+        aux = {**aux, "dropped": np.array(aux["dropped"]), "windows": np.zeros(len(z), np.int32)}
+        gnorm = np.array(gnorm)
+        if np.isfinite(loss).any():
+            best = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
+            step = self.refine(z[best])
+            gnorm[best] = float(np.linalg.norm(step.grad)) if step.finite else np.inf
+            aux["windows"][best], aux["dropped"][best] = step.windows, step.dropped
+            if step.finite:
+                es.inject([step.z], force=True)  # one of the next generation's candidates, as it is
+        return {"es": es}, z, loss, aux, gnorm, finite
+
+
 class Random(_BlackBox):
     name = "random"
 
@@ -168,7 +275,7 @@ class Random(_BlackBox):
         return {"rng": rng.bit_generator.state}, z, loss, aux, gnorm, finite
 
 
-METHODS = {"gradient": Gradient, "cmaes": CMAES, "random": Random}
+METHODS = {"gradient": Gradient, "cmaes": CMAES, "random": Random, "hybrid": Hybrid}
 
 
 def rows(method: str, iteration: int, problem: Problem, z, loss, aux, gnorm, finite, elapsed: float,
@@ -189,5 +296,5 @@ def rows(method: str, iteration: int, problem: Problem, z, loss, aux, gnorm, fin
     return out
 
 
-__all__ = ["CMAES", "Gradient", "METHODS", "Random", "forward_recipe", "iterations_for", "make_optimizer",
+__all__ = ["CMAES", "Gradient", "Hybrid", "METHODS", "Random", "WindowedStep", "forward_recipe", "windowed_gradient", "iterations_for", "make_optimizer",
            "population_size", "rows"]

@@ -3,6 +3,7 @@
     python -m tune.optimize --out runs/tune                    # the default run (CPU- or GPU-sized)
     python -m tune.optimize --config my.toml --iterations 100 --out DIR
     python -m tune.optimize --method cmaes --out DIR            # a baseline, same rollout budget
+    python -m tune.optimize --method hybrid --window 1.0 --out DIR   # CMA-ES + windowed gradient steps
     python -m tune.optimize --resume DIR                        # continue a killed run
     python -m tune.optimize --size cpu --out DIR                # the CPU default's size on any device
 
@@ -250,6 +251,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     best = min((r["loss"] for r in state["history"] if r["finite"] and r["fell"] < 0.5), default=np.inf)
     skipped = sum(1 for r in state["history"] if not r["finite"])
     dropped = sum(int(r["dropped"]) for r in state["history"])
+    windows = sum(int(r.get("windows", 0)) for r in state["history"])  # the hybrid's windowed gradients
     stop_at = total if args.stop_after is None else min(total, args.stop_after)
     while state["iteration"] < stop_at:
         t0 = time.perf_counter()
@@ -265,18 +267,26 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
             best = min(best, float(np.min(np.asarray(loss)[ok])))
         if method == "gradient":
             skipped += int(np.sum(~np.asarray(finite)))
+        if method in ("gradient", "hybrid"):
             dropped += int(np.sum(aux["dropped"]))
+            windows += int(np.sum(aux.get("windows", 0)))
         j = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
         bar.update(1)
         post = dict(loss=f"{float(loss[j]):.4g}", best=f"{best:.4g}", burden=f"{float(aux['force_rms'][j]):.3g}N",
                     balance=f"{float(aux['balance_rms'][j]):.3g}", falls=int(np.sum(np.asarray(aux["fell"]) > 0.5)))
         if method == "gradient":
             post.update(gnorm=f"{float(gnorm[j]):.3g}", skipped=skipped, dropped=dropped)
+        if method == "hybrid":
+            post.update(gnorm=f"{float(np.nanmax(np.where(np.isfinite(gnorm), gnorm, np.nan), initial=0.0)):.3g}",
+                        windows_dropped=f"{dropped}/{windows}")
         bar.set_postfix(**post)
         if state["iteration"] % t["checkpoint_every"] == 0 or state["iteration"] == total:
             CK.save(out, state)
     bar.close()
     CK.save(out, state)
+    if method == "hybrid":
+        print(f"{dropped} of {windows} windows left out of the hybrid's gradients (fallen, before a fall, "
+              f"or not finite)", file=sys.stderr)
     if method == "gradient":
         updates = sum(1 for r in state["history"])
         print(f"{skipped} of {updates} updates skipped for a gradient no scenario gave finitely; "

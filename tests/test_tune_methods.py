@@ -1,0 +1,49 @@
+"""tune/methods.py's hybrid at the short task's size: each generation's best candidate takes the
+configured optimiser's step along the windowed gradient and is a candidate of the next
+generation; with one window as long as the task that gradient is the tuner's own. Slow: the
+windowed gradient's MJX compilation takes about 6 minutes on the 2-core CPU."""
+import pickle
+
+import numpy as np
+import pytest
+
+from tests.conftest import GRAD_BATCH, SHORT_STEPS, tuner_config
+from tune import methods as M
+
+
+@pytest.fixture(scope="module")
+def hybrid(tuner_problem):
+    """The hybrid on the tuner's problem: 4 candidates a generation, windows of 0.1 s (4 of the
+    task's 0.4 s), one plain SGD step at rate 1 without clipping (tuner_config): z - grad."""
+    cfg = tuner_config(method="hybrid", popsize=4, window=0.1, refine_steps=1)
+    return M.Hybrid(tuner_problem, cfg["tune"], cfg=cfg)
+
+
+@pytest.mark.slow
+def test_the_best_candidate_steps_down_the_windowed_gradient_into_the_next_generation(hybrid, tuner_problem):
+    state = hybrid.init(np.random.default_rng(3))
+    new, z, loss, aux, gnorm, finite = hybrid.advance(state)
+    assert z.shape == (4, tuner_problem.z0.size) and np.all(finite)
+    best = int(np.argmin(loss))
+    assert np.isfinite(gnorm[best]) and np.isnan(np.delete(gnorm, best)).all()  # one gradient, the best's
+    n_windows = SHORT_STEPS // 100
+    assert aux["windows"][best] == tuner_problem.scenarios.size * n_windows and aux["dropped"][best] == 0
+    step = hybrid.refine(z[best])  # the same program on the same candidate: the same step
+    assert step.finite and step.windows == aux["windows"][best]
+    np.testing.assert_allclose(step.z, z[best] - step.grad, rtol=0, atol=1e-12)  # SGD at rate 1
+    assert float(np.linalg.norm(step.grad)) == pytest.approx(gnorm[best], rel=1e-12)
+    nearest = np.abs(np.asarray(new["es"].ask()) - step.z).max(axis=1).min()
+    assert nearest < 1e-12  # injected: one of the next generation's candidates
+    pickle.loads(pickle.dumps(new))  # the state checkpoints
+
+
+@pytest.mark.slow
+def test_one_window_as_long_as_the_task_is_the_tuners_gradient(tuner_problem, tuner_step):
+    cfg = tuner_config(method="hybrid", popsize=4, window=SHORT_STEPS / 1000, refine_steps=1)
+    whole = M.windowed_gradient(tuner_problem, cfg)
+    z = np.asarray(tuner_problem.z0) + 0.05 * np.random.default_rng(0).normal(size=tuner_problem.z0.size)
+    loss, grad, finite, windows, dropped = whole(z)
+    assert finite and windows == tuner_problem.scenarios.size and dropped == 0
+    z_new, _, want_loss, *_ = tuner_step(np.repeat(z[None], GRAD_BATCH, axis=0))
+    np.testing.assert_allclose(grad, z - np.asarray(z_new)[0], rtol=1e-7, atol=1e-10)  # SGD at rate 1: the gradient
+    assert loss == pytest.approx(float(np.asarray(want_loss)[0]), rel=1e-9)
