@@ -11,7 +11,7 @@ tuned gains (`--tuned`, default the CPU default's) and `--draws` sets drawn abou
 (each tunable gain times exp(spread N(0, 1)), clipped to params.BOUNDS), in MuJoCo's C engine,
 float64. Per carry: how many gain sets stay up, which of them has the least RMS human force, and
 for the tuned set its fall (time), its largest lean |q0| (a fall is |q0| past sim.FALL_PITCH)
-and its largest wheel torque (the wheels' limit: 40 N m in the MJCF). The closing table
+and its largest wheel torque (against the wheels' limit, the MJCF's ctrlrange). The closing table
 gives, per speed and partner, the lightest object with which no set stays up: the edge of what
 this robot carries through a turn, as far as these gain sets show.
 """
