@@ -122,29 +122,33 @@ def parse_limits(text: str) -> list:
     return limits
 
 
+def traces(robot, sets, carries, decimation: int | None = None, controller=None):
+    """Every Params of `sets` on every scenario of `carries` in MuJoCo's C engine, one host loop over
+    the longest carry (a shorter one holds still past its end): a Trace with axes (sets, carries)."""
+    from twmm_jax import c_loop, human, sim
+    from twmm_jax import scenarios as S
+    from twmm_jax.control import params as P
+
+    decimation = decimation or sim.DECIMATION
+    n = max(sim.n_steps_for(robot, human.duration(s), decimation) for s in carries)
+    loop = c_loop.make_batch_rollout(robot, n, decimation, controller=controller)
+    return c_loop.over_set(loop, P.stack(list(sets)), S.stack(list(carries), [str(i) for i in range(len(carries))]).scenarios)
+
+
 def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, decimation: int | None = None,
         turn_limit: float | str = "auto"):
     """The grid's traces on one robot variant: (robot, carries, gain names, Trace with axes (gains,
     carries), the bound on |phi''_ref| the controller used). turn_limit: controller.Design.turn_limit."""
-    import jax
-    import jax.numpy as jnp
-
-    from twmm_jax import c_loop, human, sim
     from twmm_jax import robot as rb
     from twmm_jax import scenarios as S
     from twmm_jax.control import controller as ctl
-    from twmm_jax.control import params as P
 
     robot = rb.load(variant=variant)
     design = ctl.Design(turn_limit=turn_limit)
     g = float(robot.geometry.gravity)
     carries = {S.turning_label(*c): S.turning_carry(*c, g) for c in S.TURNING_GRID}
     gains = gain_sets(tuned_path, overrides)
-    decimation = decimation or sim.DECIMATION
-    n = max(sim.n_steps_for(robot, human.duration(s), decimation) for s in carries.values())
-    stack = lambda trees: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *trees)  # noqa: E731
-    loop = c_loop.make_batch_rollout(robot, n, decimation, controller=ctl.make(robot, design))
-    trace = c_loop.over_set(loop, stack([P.as_arrays(p) for p in gains.values()]), stack(list(carries.values())))
+    trace = traces(robot, gains.values(), carries.values(), decimation, ctl.make(robot, design))
     return robot, carries, list(gains), trace, ctl.turn_limit_for(ctl.plant_from_robot(robot), design)
 
 

@@ -22,7 +22,7 @@ import pathlib
 import sys
 import time
 
-from twmm_jax.turning import TUNED, gain_sets, write_csv
+from twmm_jax.turning import TUNED, gain_sets, traces, write_csv
 
 EDGE_MASSES = (1.0, 2.0, 2.5, 3.0, 4.0, 5.0)
 EDGE_SPEEDS = (0.2, 0.3, 0.4, 0.45)
@@ -49,24 +49,15 @@ def drawn_sets(tuned, n: int, spread: float, seed: int) -> list:
 
 def run(variant: str, tuned_path: pathlib.Path, draws: int, spread: float, seed: int):
     """(names of the gain sets, the EDGE_GRID labels, Trace with axes (sets, carries), robot)."""
-    import jax
-    import jax.numpy as jnp
-
-    from twmm_jax import c_loop, human, sim
     from twmm_jax import robot as rb
     from twmm_jax import scenarios as S
-    from twmm_jax.control import params as P
 
     robot = rb.load(variant=variant)
     g = float(robot.geometry.gravity)
     named = gain_sets(tuned_path)
     sets = list(named.values()) + drawn_sets(named["tuned"], draws, spread, seed)
     names = list(named) + [f"drawn{i}" for i in range(draws)]
-    carries = [S.turning_carry(*c, g) for c in EDGE_GRID]
-    n = max(sim.n_steps_for(robot, human.duration(s)) for s in carries)
-    stack = lambda trees: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(a) for a in x]), *trees)  # noqa: E731
-    loop = c_loop.make_batch_rollout(robot, n)
-    trace = c_loop.over_set(loop, stack([P.as_arrays(p) for p in sets]), stack(carries))
+    trace = traces(robot, sets, [S.turning_carry(*c, g) for c in EDGE_GRID])
     return names, [S.turning_label(*c) for c in EDGE_GRID], trace, robot
 
 
