@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU measurements of the README, by stage, on a machine with one GPU and no MuJoCo installed:
-#   bash benchmarks/gpu.sh core|throughput|sweep|tune   (results under $OUT, default ./gpu_out)
+#   bash benchmarks/gpu.sh core|throughput|host|sweep|hybrid|tune   (results under $OUT, default ./gpu_out)
 # Wheels for the device's Python (mujoco, mujoco-mjx, cma, ...) in .whl/ are installed with
 # --target, as the device's README says; each command has its own time limit and writes as it goes.
 set -u
@@ -38,6 +38,21 @@ case "$1" in
     mjx16 100
     for d in sweep10k sweep1024 sweep16_f64; do to_parquet /tmp/$d "$OUT/$d.parquet"; done
     run 200 python3 -m benchmarks.throughput --batches "" --grad-batches 256 --horizon 1 --out "$OUT/grad.json" ;;
+  host)  # the GPU rows beside the same host's 16-core mujoco.rollout and C engine, in one run
+    run 330 python3 -m benchmarks.throughput --batches 1024,16384 --horizon 1 --open-loop-batches 16384 \
+      --native-batches 16384 --c-batches 1024 --c-threads "$(nproc)" --grad-batches "" --out "$OUT/host.json"
+    sweep10k 170 /tmp/sweep10k
+    run 50 python3 -m sweeps summarize /tmp/sweep10k
+    cp /tmp/sweep10k/_summary/pareto.png "$OUT/" 2>>"$log"; to_parquet /tmp/sweep10k "$OUT/sweep10k.parquet" ;;
+  hybrid)  # the hybrid against CMA-ES alone on the GPU default's task over its first HYBRID_HORIZON s,
+    # GENS_<method> generations each, for each of SEEDS; run directories tarred into $OUT as they end
+    mkdir -p /tmp/hybrid
+    for m in ${METHODS:-hybrid cmaes}; do for s in ${SEEDS:-0 1 2}; do
+      g=$(eval echo \${GENS_$m:-4})
+      run "${RUN_LIMIT:-400}" python3 -m tune.optimize --out "/tmp/hybrid/${m}_s$s" --method "$m" --seed "$s" \
+        --horizon "${HYBRID_HORIZON:-10}" --budget $((g * 256 * 16)) --no-evaluate --figure-horizon 1
+      tar -czf "$OUT/hybrid_runs.tgz" -C /tmp/hybrid .
+    done; done ;;
   tune)
     # straight under $OUT: its checkpoint and history (written every iteration) come back if cut off
     run "${TUNE_LIMIT:-580}" python3 -m tune.optimize --out "$OUT/tune_gpu" --no-evaluate --no-progress ;;
