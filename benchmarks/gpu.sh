@@ -44,15 +44,15 @@ case "$1" in
     sweep10k 170 /tmp/sweep10k
     run 50 python3 -m sweeps summarize /tmp/sweep10k
     cp /tmp/sweep10k/_summary/pareto.png "$OUT/" 2>>"$log"; to_parquet /tmp/sweep10k "$OUT/sweep10k.parquet" ;;
-  hybrid)  # the hybrid against CMA-ES alone on the GPU default's task over its first HYBRID_HORIZON s,
-    # GENS_<method> generations each, for each of SEEDS; run directories tarred into $OUT as they end
+  hybrid)  # the hybrid against CMA-ES alone on the GPU default's task over its first HYBRID_HORIZON s:
+    # RUNS of method:seed in order, GENS_<method> generations each; run directories tarred into $OUT
     mkdir -p /tmp/hybrid
-    for m in ${METHODS:-hybrid cmaes}; do for s in ${SEEDS:-0 1 2}; do
-      g=$(eval echo \${GENS_$m:-4})
+    for r in ${RUNS:-hybrid:0 cmaes:0 cmaes:1 hybrid:1 hybrid:2 cmaes:2}; do
+      m=${r%%:*}; s=${r##*:}; g=$(eval echo \${GENS_$m:-4})
       run "${RUN_LIMIT:-400}" python3 -m tune.optimize --out "/tmp/hybrid/${m}_s$s" --method "$m" --seed "$s" \
         --horizon "${HYBRID_HORIZON:-10}" --budget $((g * 256 * 16)) --no-evaluate --figure-horizon 1
       tar -czf "$OUT/hybrid_runs.tgz" -C /tmp/hybrid .
-    done; done ;;
+    done ;;
   tune)
     # straight under $OUT: its checkpoint and history (written every iteration) come back if cut off
     run "${TUNE_LIMIT:-580}" python3 -m tune.optimize --out "$OUT/tune_gpu" --no-evaluate --no-progress ;;
