@@ -2,6 +2,7 @@
 engines_agree's comparison on a hand-made pair."""
 import json
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -106,3 +107,32 @@ def test_windows_runs_at_a_tiny_size_and_its_whole_window_is_the_differences(tmp
     assert [(r["point"], r["n_windows"]) for r in rows] == [("paper", 2), ("paper", 1), ("tuned", 2), ("tuned", 1)]
     assert all(r["cosine"] > 0.999 for r in rows if r["n_windows"] == 1)
     assert all(r["dropped"] == 0 and r["descent"] < 0 for r in rows)
+
+
+def test_methods_clock_reads_histories_and_times_each_runs_final_best(tmp_path, capsys):
+    from benchmarks import methods_clock
+
+    def write(name, method, losses, iter_s):
+        run = tmp_path / name
+        run.mkdir()
+        rows, elapsed = [], 0.0
+        for it, (ls, dt) in enumerate(zip(losses, iter_s)):
+            elapsed += dt
+            for start, loss in enumerate(ls):
+                rows.append({"method": method, "iteration": it, "start": start, "loss": loss, "finite": True,
+                             "fell": 1.0 if loss > 50 else 0.0, "elapsed_s": elapsed, "iter_s": dt,
+                             "windows": 4 if method == "hybrid" and start == 0 else 0, "dropped": 0})
+        pd.DataFrame(rows).to_parquet(run / "history.parquet")
+        return run
+
+    hybrid = write("hybrid_s0", "hybrid", [[2.0, 3.0, 99.0], [1.5, 2.5, 4.0]], [10.0, 5.0])
+    cmaes = write("cmaes_s0", "cmaes", [[2.0, 3.0, 4.0], [1.8, 2.2, 2.4], [1.2, 9.0, 99.0]], [1.0, 1.0, 1.0])
+    rows = methods_clock.rows(hybrid)
+    assert [r["best_so_far"] for r in rows] == [2.0, 1.5]  # the fallen candidate (99) never counts
+    assert rows[1]["injected"] == 2.5 and rows[1]["parent"] == 2.0  # index 1 against the last best
+    assert methods_clock.time_to(methods_clock.rows(cmaes), 1.5) == 3.0
+    assert np.isnan(methods_clock.time_to(rows, 1.2))
+    assert methods_clock.main([str(hybrid), str(cmaes)]) == 0
+    assert "hybrid_s0" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="not a run directory"):
+        methods_clock.main([str(tmp_path / "missing")])
