@@ -8,7 +8,7 @@ import pytest
 
 from twmm_jax import kinematics as K
 from twmm_jax import robot as rb
-from twmm_jax.control import arm, base
+from twmm_jax.control import arm, base, observers
 from twmm_jax.control import controller as controller_lib
 from twmm_jax.control import params as P
 
@@ -160,6 +160,31 @@ def test_unlimited_actuators_are_never_clipped(robot):
     np.testing.assert_array_equal(np.asarray(controller_lib.saturate(tau, plant.ctrl_low, plant.ctrl_high)), np.asarray(tau))
 
 
+def test_the_rtobs_rolled_gravity_is_mujocos_holding_torque_on_a_rolled_body(robot):
+    """Design.rtob_gravity: at rest on a body rolled 0.2 rad, the torques that hold the arm
+    (mj_rne's gravity, qfrc_bias at zero velocity) are what the 'roll' model explains, so its RTOB
+    sees no human; the upright model (the paper's) leaves a lateral force at the control point,
+    the arm's sideways weight read as a pull."""
+    m, g = robot.mj_model, robot.geometry
+    d = mujoco.MjData(m)
+    roll = 0.2
+    qpos = np.asarray(rb.rest_qpos(robot), float)
+    quat = np.zeros(4)
+    mujoco.mju_mulQuat(quat, qpos[3:7].copy(), np.array([np.cos(roll / 2), np.sin(roll / 2), 0.0, 0.0]))
+    qpos[3:7] = quat
+    d.qpos[:] = qpos
+    mujoco.mj_forward(m, d)
+    s = rb.sense(robot, d)
+    holding = d.qfrc_bias[list(robot.idx.arm_qvel[:4])]
+    q = controller_lib.chain_angles(s)
+    v = jnp.zeros(9)
+    reac = {name: holding - np.asarray(controller_lib._rtob_model(g, q, v, r)[1])
+            for name, r in (("upright", None), ("roll", s.roll))}
+    np.testing.assert_allclose(reac["roll"], 0.0, atol=2e-5)  # the chain's and the MJCF's masses: test_kinematics
+    phantom = observers.wrench_from_torques(controller_lib.wrench_jacobian(g, q), jnp.asarray(reac["upright"]))
+    assert abs(float(phantom[1])) > 1.0  # N, sideways at the control point
+
+
 def test_turn_limit_bounds_eq_34_on_unlimited_wheels_only(robot):
     """Design.turn_limit: 'auto' bounds |phi''_ref| at UNLIMITED_WHEELS_TURN_LIMIT on the ideal robot
     (no torque limit) and not at all on the modelled one; a number is that bound everywhere, inf is
@@ -191,7 +216,8 @@ def test_turn_limit_bounds_eq_34_on_unlimited_wheels_only(robot):
 @pytest.mark.parametrize("field,bad,match", [("manipulability", "root", "manipulability reading 'root'"),
                                              ("saturation", "none", "unknown saturation 'none'"),
                                              ("turn_limit", -1.0, "turn_limit must be 'auto', inf or a positive"),
-                                             ("turn_limit", "big", "turn_limit must be 'auto', inf or a positive")])
+                                             ("turn_limit", "big", "turn_limit must be 'auto', inf or a positive"),
+                                             ("rtob_gravity", "tilted", "unknown rtob_gravity 'tilted'")])
 def test_bad_design_is_a_one_line_error(robot, field, bad, match):
     with pytest.raises(ValueError, match=match) as e:
         controller_lib.make(robot, controller_lib.Design(**{field: bad}))

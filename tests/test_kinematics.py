@@ -202,6 +202,7 @@ def _all_functions(g):
         "link_com_jacobian": lambda q: K.link_com_jacobian(g, q)[1],
         "kinetic_q_gradient": lambda q: K.kinetic_q_gradient(g, q, jnp.concatenate([q[:2], q])),
         "gravity_torques": lambda q: K.gravity_torques(g, q),
+        "rolled_gravity_torques": lambda q: K.rolled_gravity_torques(g, q, 0.2),
         "momentum": lambda q: K.momentum(g, q, jnp.concatenate([q[:2], q])),
         "arm_inertia_diagonal": lambda q: K.arm_inertia_diagonal(g, q),
         "second_pendulum_gradient": lambda q: K.second_pendulum_gradient(g, q),
@@ -290,3 +291,39 @@ def test_closed_forms_equal_autodiff(robot):
         mass, grav = _pendulum_by_autodiff(g, q[0], q_g, l_g, i_g)
         np.testing.assert_allclose(pend.mass, mass, atol=1e-12)
         np.testing.assert_allclose(pend.gravity, grav, atol=1e-12)
+
+
+def test_rolled_gravity_torques_match_mujocos_potential_on_a_rolled_body(robot):
+    """rows 1..6 against central differences of MuJoCo's potential sum_b m_b g z_b over the arm's
+    joints, the free joint at Rz(phi) Ry(q0) Rx(roll); roll 0 gives gravity_torques; the IMU reads the roll."""
+    m, g = robot.mj_model, robot.geometry
+    rng = np.random.default_rng(3)
+    d = mujoco.MjData(m)
+    arm = list(robot.idx.arm_qpos)
+
+    def potential(qpos):
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        return float(np.sum(m.body_mass * d.xipos[:, 2])) * float(g.gravity)
+
+    for _ in range(10):
+        q0, phi, roll = rng.uniform(-0.6, 0.6), rng.uniform(-np.pi, np.pi), rng.uniform(-0.5, 0.5)
+        qpos = rb.rest_qpos(robot, pitch=q0, phi=phi)
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, qpos[3:7].copy(), np.array([np.cos(roll / 2), np.sin(roll / 2), 0.0, 0.0]))
+        qpos[3:7] = quat
+        qpos[arm] = rng.uniform(-np.pi, np.pi, size=6)
+        q = jnp.asarray(np.concatenate([[q0], qpos[arm]]))
+        h, fd = 1e-6, []
+        for j in arm:
+            up, down = qpos.copy(), qpos.copy()
+            up[j] += h
+            down[j] -= h
+            fd.append((potential(up) - potential(down)) / (2 * h))
+        # 2e-5 N m: the chain's and the MJCF's masses and COMs agree to ~1e-7 m (POS_TOL), at roll 0 too
+        np.testing.assert_allclose(K.rolled_gravity_torques(g, q, roll)[1:], fd, atol=2e-5)
+        np.testing.assert_allclose(K.rolled_gravity_torques(g, q, 0.0), K.gravity_torques(g, q), atol=1e-12)
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        s = rb.sense(robot, d)
+        np.testing.assert_allclose([s.roll, s.q0], [roll, q0], atol=1e-12)

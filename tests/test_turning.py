@@ -63,6 +63,7 @@ def test_roll_of_a_body_turned_about_its_x_axis():
     (["--decimation", "0"], "--decimation must be a positive number of steps, got 0"),
     (["--turn-limit", "0"], "--turn-limit takes auto, inf or positive numbers (rad/s^2), comma-separated, got '0'"),
     (["--turn-limit", "20,x"], "--turn-limit takes auto, inf or positive numbers"),
+    (["--rtob-gravity", "tilted"], "--rtob-gravity takes upright or roll, comma-separated, got 'tilted'"),
 ])
 def test_bad_input_is_one_line(capsys, argv, message):
     assert TU.main(argv) == 2

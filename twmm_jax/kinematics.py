@@ -826,6 +826,30 @@ def gravity_torques(geom: Geometry, q: jax.Array) -> jax.Array:
     return _stack(_gravity_torques(geom, chain(geom, q)), _dtype(q))
 
 
+def rolled_up(q0: jax.Array, roll: jax.Array) -> list:
+    """The world's up in Sigma_R for a body rolled by `roll` about its own (pitched) x axis, the
+    free joint's rotation being Rz(phi) Ry(q0) Rx(roll) (robot.pitch_yaw's Z-Y-X order):
+    Ry(q0) Rx(roll)^T Ry(q0)^T e_z, which is e_z at roll 0."""
+    s0, c0, sr, cr = jnp.sin(q0), jnp.cos(q0), jnp.sin(roll), jnp.cos(roll)
+    return [s0 * c0 * (cr - 1.0), sr * c0, s0 * s0 + c0 * c0 * cr]
+
+
+def _rolled_gravity_torques(geom: Geometry, c: Chain, roll: jax.Array) -> list:
+    up = rolled_up(c.q[0], roll)
+    jac = _com_jacobian(c)
+    g, masses = _entries(geom.gravity), _entries(geom.link_mass)
+    return [_mul(g, _add(*[_mul(masses[i], _add(*[_mul(up[k], jac[i][j][k]) for k in range(3)]))
+                           for i in range(len(LINK_FRAME))]))
+            for j in range(len(CHAIN_JOINTS))]
+
+
+def rolled_gravity_torques(geom: Geometry, q: jax.Array, roll: jax.Array) -> jax.Array:
+    """gravity_torques with the body rolled by `roll` (the IMU's, rad): rows 1..6 (the arm's joints)
+    are dU/dq of U = g sum_i m_i up . com_i, up = rolled_up(q0, roll); row 0 holds the same sum over
+    q0's column, without up's own dependence on q0 (the RTOB reads rows 1..4 only)."""
+    return _stack(_rolled_gravity_torques(geom, chain(geom, q), roll), _dtype(q))
+
+
 def matvec(m: jax.Array, v: jax.Array) -> jax.Array:
     """m @ v for a small matrix, entry by entry (elementwise under vmap, like everything here)."""
     return _stack(_mv(_entries(m), _entries(v)), _dtype(m))

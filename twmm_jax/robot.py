@@ -75,6 +75,7 @@ class Sensors(NamedTuple):
     wheel_dot: jax.Array  # (2,)
     q: jax.Array  # (6,) q1..q6 (q5, q6 are the passive encoders)
     q_dot: jax.Array  # (6,)
+    roll: jax.Array  # body roll about its own x axis (IMU; Z-Y-X Euler angles), read only by the RTOB's "roll" model
 
 
 class Truth(NamedTuple):
@@ -223,6 +224,7 @@ def sense(robot: Robot, d: mjx.Data) -> Sensors:
         wheel_dot=at(qvel, i.wheel_qvel),
         q=at(qpos, i.arm_qpos),
         q_dot=at(qvel, i.arm_qvel),
+        roll=jnp.arctan2(r[2, 1], r[2, 2]),
     )
 
 

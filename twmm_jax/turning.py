@@ -6,6 +6,7 @@
         --trace-gains table_iv --trace-span 7.17,7.27  # every 1 ms step of a divergence (eq. 34 as printed)
     python -m twmm_jax.turning --variant ideal --set follow_m=1e6   # every gain set with a value changed
     python -m twmm_jax.turning --turn-limit inf,50,20,10 --out docs/turning_limits.csv   # the turn's bound
+    python -m twmm_jax.turning --rtob-gravity upright,roll --out docs/turning_rtob.csv  # the RTOB's gravity
 
 Each carry: at rest 1 s, speed up over 1 s to `speed` along W X, 1.5 s on, turn to W Y over
 `turn` s, 1 s on, stop over 1 s, hold 3 s; the partner's impedance a factor of Tsuji's, the object
@@ -24,7 +25,8 @@ body. `--trace NAME` prints that carry's rows around its first lift-off or fall:
 contact depth, rates and torques, the pitch, its rate and its command, the object's speed as the
 controller estimates it, k, V, the human force and the body's roll. `--turn-limit` sets the
 controller's bound on the turn's acceleration reference (controller.Design.turn_limit; inf: eq. 34
-as printed), one grid per value.
+as printed), one grid per value; `--rtob-gravity` the gravity in the RTOB's model of the arm
+(controller.Design.rtob_gravity: the body upright, the paper's, or rolled by the IMU's roll).
 """
 from __future__ import annotations
 
@@ -122,6 +124,17 @@ def parse_limits(text: str) -> list:
     return limits
 
 
+def parse_gravities(text: str) -> list[str]:
+    """'upright,roll' -> ['upright', 'roll']: each one of controller.RTOB_GRAVITY, else a one-line
+    ValueError naming the text."""
+    from twmm_jax.control import controller as ctl
+
+    gravities = [x.strip() for x in text.split(",")]
+    if not gravities or any(g not in ctl.RTOB_GRAVITY for g in gravities):
+        raise ValueError(f"--rtob-gravity takes {' or '.join(ctl.RTOB_GRAVITY)}, comma-separated, got {text!r}")
+    return gravities
+
+
 def traces(robot, sets, carries, decimation: int | None = None, controller=None):
     """Every Params of `sets` on every scenario of `carries` in MuJoCo's C engine, one host loop over
     the longest carry (a shorter one holds still past its end): a Trace with axes (sets, carries)."""
@@ -136,15 +149,16 @@ def traces(robot, sets, carries, decimation: int | None = None, controller=None)
 
 
 def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, decimation: int | None = None,
-        turn_limit: float | str = "auto"):
+        turn_limit: float | str = "auto", rtob_gravity: str = "upright"):
     """The grid's traces on one robot variant: (robot, carries, gain names, Trace with axes (gains,
-    carries), the bound on |phi''_ref| the controller used). turn_limit: controller.Design.turn_limit."""
+    carries), the bound on |phi''_ref| the controller used). turn_limit, rtob_gravity: those of
+    controller.Design."""
     from twmm_jax import robot as rb
     from twmm_jax import scenarios as S
     from twmm_jax.control import controller as ctl
 
     robot = rb.load(variant=variant)
-    design = ctl.Design(turn_limit=turn_limit)
+    design = ctl.Design(turn_limit=turn_limit, rtob_gravity=rtob_gravity)
     g = float(robot.geometry.gravity)
     carries = {S.turning_label(*c): S.turning_carry(*c, g) for c in S.TURNING_GRID}
     gains = gain_sets(tuned_path, overrides)
@@ -152,7 +166,7 @@ def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, d
     return robot, carries, list(gains), trace, ctl.turn_limit_for(ctl.plant_from_robot(robot), design)
 
 
-def table(robot, variant, carries, gains, trace, dt, turn_limit: float):
+def table(robot, variant, carries, gains, trace, dt, turn_limit: float, rtob_gravity: str = "upright"):
     import numpy as np
 
     from twmm_jax import human
@@ -170,7 +184,7 @@ def table(robot, variant, carries, gains, trace, dt, turn_limit: float):
             airborne = np.isnan(contact).all(axis=1) & upright
             row_dt = float(tr["t"][1] - tr["t"][0])
             rows.append({
-                "variant": variant, "turn_limit": turn_limit, "gains": gname, "carry": cname,
+                "variant": variant, "turn_limit": turn_limit, "rtob_gravity": rtob_gravity, "gains": gname, "carry": cname,
                 "fell_at": float(tr["t"][np.argmax(fell)]) if fell.any() else None,
                 "diverged": bool(tr["diverged"].any()),
                 "force_rms": float(np.sqrt(np.mean(f[upright] ** 2))) if upright.any() else float("nan"),
@@ -196,17 +210,17 @@ def format_rows(rows) -> str:
 
 
 def format_summary(rows) -> str:
-    """Per robot variant, turn bound and gain set: the carries, falls, divergences and lift-offs."""
+    """Per robot variant, turn bound, RTOB gravity and gain set: the carries, falls, divergences and lift-offs."""
     groups: dict = {}
     for r in rows:
-        g = groups.setdefault((r["variant"], r["turn_limit"], r["gains"]), [0, 0, 0, 0])
+        g = groups.setdefault((r["variant"], r["turn_limit"], r.get("rtob_gravity", "upright"), r["gains"]), [0, 0, 0, 0])
         g[0] += 1
         g[1] += r["fell_at"] is not None
         g[2] += r["diverged"]
         g[3] += r["wheel_lift_at"] is not None
-    out = [f"{'variant':<9}{'turn lim':>8}  {'gains':<10}{'carries':>8}{'falls':>6}{'diverged':>9}{'a wheel off':>12}"]
-    for (variant, limit, gains), (n, falls, div, lifts) in groups.items():
-        out.append(f"{variant:<9}{limit:8g}  {gains:<10}{n:8d}{falls:6d}{div:9d}{lifts:12d}")
+    out = [f"{'variant':<9}{'turn lim':>8}  {'RTOB':<8}{'gains':<10}{'carries':>8}{'falls':>6}{'diverged':>9}{'a wheel off':>12}"]
+    for (variant, limit, gravity, gains), (n, falls, div, lifts) in groups.items():
+        out.append(f"{variant:<9}{limit:8g}  {gravity:<8}{gains:<10}{n:8d}{falls:6d}{div:9d}{lifts:12d}")
     return "\n".join(out)
 
 
@@ -263,12 +277,16 @@ def main(argv=None) -> int:
     ap.add_argument("--turn-limit", default="auto", metavar="L[,L...]",
                     help="the controller's bound on |phi''_ref|: auto (the default: controller.Design's), inf "
                          "(eq. 34 as printed) or rad/s^2; several: one grid each")
+    ap.add_argument("--rtob-gravity", default="upright", metavar="G[,G...]",
+                    help="the gravity in the RTOB's model: upright (the default, the paper's) or roll (the IMU's); "
+                         "several: one grid each")
     ap.add_argument("--out", default=None, help="write the table as CSV here")
     args = ap.parse_args(argv)
     try:
         overrides = parse_overrides(args.set)
         span = None if args.trace_span is None else parse_span(args.trace_span)
         limits = parse_limits(args.turn_limit)
+        gravities = parse_gravities(args.rtob_gravity)
         if args.decimation is not None and args.decimation < 1:
             raise ValueError(f"--decimation must be a positive number of steps, got {args.decimation}")
     except ValueError as e:
@@ -289,14 +307,15 @@ def main(argv=None) -> int:
     precision.set_precision("float64")
     rows = []
     for limit in limits:
-        for variant in (("modelled", "ideal") if args.variant == "both" else (args.variant,)):
-            t0 = time.perf_counter()
-            robot, carries, gains, trace, bound = run(variant, tuned, overrides, args.decimation, limit)
-            rows += table(robot, variant, carries, gains, trace, robot.dt, bound)
-            print(f"{variant}: {len(gains)} gain sets x {len(carries)} carries in {time.perf_counter() - t0:.0f} s",
-                  file=sys.stderr)
-            if args.trace:
-                print_trace(robot, carries, gains, trace, args.trace, args.trace_gains, span)
+        for gravity in gravities:
+            for variant in (("modelled", "ideal") if args.variant == "both" else (args.variant,)):
+                t0 = time.perf_counter()
+                robot, carries, gains, trace, bound = run(variant, tuned, overrides, args.decimation, limit, gravity)
+                rows += table(robot, variant, carries, gains, trace, robot.dt, bound, gravity)
+                print(f"{variant}: {len(gains)} gain sets x {len(carries)} carries in {time.perf_counter() - t0:.0f} s",
+                      file=sys.stderr)
+                if args.trace:
+                    print_trace(robot, carries, gains, trace, args.trace, args.trace_gains, span)
     print(format_rows(rows))
     print()
     print(format_summary(rows))

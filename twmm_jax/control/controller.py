@@ -30,6 +30,7 @@ class Plant(NamedTuple):
     ctrl_high: jax.Array
 
 
+RTOB_GRAVITY = ("upright", "roll")  # Design.rtob_gravity
 SATURATIONS = ("balance_first", "per_joint")
 # The bound on |phi''_ref| that Design.turn_limit = "auto" sets where the wheels have no torque limit
 # (the ideal robot), rad/s^2: of the values `python -m twmm_jax.turning --turn-limit inf,50,20,10` tries
@@ -56,11 +57,17 @@ class Design(NamedTuple):
       Not in the paper, whose robot bounds the turn by its wheels' torque limit: without one (the
       ideal robot) a flip of k near v_a asks for hundreds of rad/s^2, lifts a wheel and ends in a
       divergence (docs/fidelity.md, "What diverged on the ideal robot, and the turn bound").
+    rtob_gravity: the gravity in the RTOB's model of the arm. 'upright' (the default, the paper's):
+      the body upright across the axle, as on two wheels; 'roll': the body rolled by the IMU's roll
+      (kinematics.rolled_gravity_torques). Not in the paper: once the partner's pull lifts a wheel
+      the body rolls, the upright model reads the arm's sideways weight as the human's pull, and
+      the impedance yields to it (docs/fidelity.md, "The RTOB on a rolled body").
     """
 
     manipulability: str = "det"
     saturation: str = "balance_first"
     turn_limit: float | str = "auto"
+    rtob_gravity: str = "upright"
 
 
 def check_design(design: Design) -> Design:
@@ -73,6 +80,8 @@ def check_design(design: Design) -> Design:
     limit = design.turn_limit
     if limit != "auto" and (isinstance(limit, bool) or not isinstance(limit, (int, float)) or not limit > 0):
         raise ValueError(f"turn_limit must be 'auto', inf or a positive number of rad/s^2, got {limit!r}")
+    if design.rtob_gravity not in RTOB_GRAVITY:
+        raise ValueError(f"unknown rtob_gravity {design.rtob_gravity!r}; known: {', '.join(RTOB_GRAVITY)}")
     return design
 
 
@@ -184,15 +193,17 @@ def _arm_momentum(geom: K.Geometry, q: jax.Array, v: jax.Array) -> jax.Array:
     return K.momentum(geom, q, v)[3:7]
 
 
-def _rtob_model(geom: K.Geometry, q: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _rtob_model(geom: K.Geometry, q: jax.Array, v: jax.Array, roll: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """The RTOB's model of q1..q4 (Lagrange): the momenta p = M v, and what it explains besides
     dp/dt, gravity less dT/dq (both in closed form: kinematics.kinetic_terms).
 
     The dT/dq term carries the centrifugal forces of the platform's turn and of the arm's own
-    motion, which the observer would otherwise report as the human's force.
+    motion, which the observer would otherwise report as the human's force. roll: the body's
+    (Design.rtob_gravity 'roll'), or None for the body upright across the axle (the paper's).
     """
     dt_dq, p = K.kinetic_terms(geom, q, v)
-    return p[3:7], K.gravity_torques(geom, q)[1:5] - dt_dq[1:5]
+    gravity = K.gravity_torques(geom, q) if roll is None else K.rolled_gravity_torques(geom, q, roll)
+    return p[3:7], gravity[1:5] - dt_dq[1:5]
 
 
 def _init(plant: Plant, params: Params, s: Sensors, load: jax.Array | None = None) -> ControllerState:
@@ -227,7 +238,7 @@ def _step(plant: Plant, design: Design, params: Params, state: ControllerState, 
 
     # reaction torque observer -> human force at the control point
     v = _generalised_rates(geom, s)
-    momentum, model_torque = _rtob_model(geom, c, v)
+    momentum, model_torque = _rtob_model(geom, c, v, s.roll if design.rtob_gravity == "roll" else None)
     rob, tau_reac = observers.rtob_update(state.rob, state.tau[2:], momentum, model_torque, params.g_rob, plant.dt)
     wrench = observers.wrench_from_torques(wrench_jacobian(geom, c), tau_reac)
     f_hat = wrench[:3] - state.wrench0[:3]  # the human's force: the load less the object's weight
