@@ -213,7 +213,7 @@ def format_summary(rows) -> str:
     """Per robot variant, turn bound, RTOB gravity and gain set: the carries, falls, divergences and lift-offs."""
     groups: dict = {}
     for r in rows:
-        g = groups.setdefault((r["variant"], r["turn_limit"], r.get("rtob_gravity", "upright"), r["gains"]), [0, 0, 0, 0])
+        g = groups.setdefault((r["variant"], r["turn_limit"], r["rtob_gravity"], r["gains"]), [0, 0, 0, 0])
         g[0] += 1
         g[1] += r["fell_at"] is not None
         g[2] += r["diverged"]
