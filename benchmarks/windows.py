@@ -16,7 +16,9 @@ tuner's (its weights, its balance guard against the base gains' own rollout of t
 W and point the table gives the gradient's cosine with the differences, the windows dropped
 (fallen) of those differentiated, and the loss change of a step of --descent-step along -g/|g| in
 z beside the same step along the differences' own direction (the best a unit step can do to first
-order): a gradient earns its place where its step lowers the loss about as much.
+order): a gradient earns its place where its step lowers the loss about as much. Beside them the
+step the hybrid takes (Adam's first from a fresh state: --descent-step times sign(g) in every
+coordinate, of norm --descent-step x sqrt(d)).
 """
 from __future__ import annotations
 
@@ -163,28 +165,32 @@ def table(args, command: str) -> int:
         eye = np.eye(d)
         cands = [z] + [z + s * h * eye[i] for i in range(d) for s in (1.0, -1.0)]
         cands += [z - step * g / (np.linalg.norm(g) + 1e-300) for g in grads_w]
+        cands += [z - step * np.sign(g) for g in grads_w]  # Adam's first step from a fresh state (the hybrid's)
         t0 = time.perf_counter()
         loss = np.asarray(problem.evaluate_batch(np.stack(cands), scen, problem.reference).loss, float)
         fd = (loss[1:1 + 2 * d:2] - loss[2:2 + 2 * d:2]) / (2 * h)
         best = np.asarray(problem.evaluate_batch((z - step * fd / np.linalg.norm(fd))[None], scen, problem.reference).loss, float)[0]
         seconds = time.perf_counter() - t0
-        for r, g, after in zip(got["windows"], grads_w, loss[1 + 2 * d:]):
+        n_w = len(grads_w)
+        for r, g, after, adam in zip(got["windows"], grads_w, loss[1 + 2 * d:1 + 2 * d + n_w], loss[1 + 2 * d + n_w:]):
             p = r["points"][name]
             rows.append({"scenario": got["label"], "point": name, "window_s": r["window_s"], "n_windows": r["n_windows"],
                          "dropped": p["dropped"], "windows": p["windows"], "loss": p["loss"], "loss_c": float(loss[0]),
                          "grad_norm": float(np.linalg.norm(g)), "fd_norm": float(np.linalg.norm(fd)),
                          "cosine": float(g @ fd / (np.linalg.norm(g) * np.linalg.norm(fd) + 1e-300)),
                          "descent": float(after - loss[0]), "fd_descent": float(best - loss[0]),
+                         "adam_descent": float(adam - loss[0]),
                          "gradient_s": r["gradient_s"], "forward_s": r["forward_s"], "device": got["device"],
                          "precision": got["precision"], "differences_s": seconds, "command": command,
                          "grads_command": got["command"]})
     print(f"{got['label']}: windowed gradients on {got['device']} ({got['precision']}, MJX), central differences "
           f"(step {h:g} in z) on the C engine in float64; steps of {step:g} in z")
     print(f"{'point':<7}{'W s':>7}{'windows':>8}{'dropped':>8}{'cosine':>8}{'|g|':>10}{'|g_fd|':>10}"
-          f"{'dL along -g':>12}{'along -fd':>11}{'grad s':>8}")
+          f"{'dL along -g':>12}{'along -fd':>11}{'Adam step':>10}{'grad s':>8}")
     for r in rows:
         print(f"{r['point']:<7}{r['window_s']:>7.2f}{r['n_windows']:>8}{r['dropped']:>8}{r['cosine']:>8.3f}{r['grad_norm']:>10.3g}"
-              f"{r['fd_norm']:>10.3g}{r['descent']:>12.4f}{r['fd_descent']:>11.4f}{r['gradient_s']:>8.1f}")
+              f"{r['fd_norm']:>10.3g}{r['descent']:>12.4f}{r['fd_descent']:>11.4f}{r['adam_descent']:>10.4f}"
+              f"{r['gradient_s']:>8.1f}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)

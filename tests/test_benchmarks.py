@@ -106,6 +106,7 @@ def test_windows_runs_at_a_tiny_size_and_its_whole_window_is_the_differences(tmp
     rows = json.loads(table.read_text())
     assert [(r["point"], r["n_windows"]) for r in rows] == [("paper", 2), ("paper", 1), ("tuned", 2), ("tuned", 1)]
     assert all(r["cosine"] > 0.999 for r in rows if r["n_windows"] == 1)
+    assert all(np.isfinite(r["adam_descent"]) for r in rows)  # the hybrid's sign step, beside -g/|g|
     assert all(r["dropped"] == 0 and r["descent"] < 0 for r in rows)
 
 
