@@ -169,9 +169,8 @@ def test_the_rtobs_rolled_gravity_is_mujocos_holding_torque_on_a_rolled_body(rob
     d = mujoco.MjData(m)
     roll = 0.2
     qpos = np.asarray(rb.rest_qpos(robot), float)
-    quat = np.zeros(4)
-    mujoco.mju_mulQuat(quat, qpos[3:7].copy(), np.array([np.cos(roll / 2), np.sin(roll / 2), 0.0, 0.0]))
-    qpos[3:7] = quat
+    q0, phi = (float(x) for x in rb.pitch_yaw(jnp.asarray(qpos[3:7])))
+    qpos[3:7] = rb.yaw_pitch_quat(phi, q0, roll)
     d.qpos[:] = qpos
     mujoco.mj_forward(m, d)
     s = rb.sense(robot, d)

@@ -309,9 +309,7 @@ def test_rolled_gravity_torques_match_mujocos_potential_on_a_rolled_body(robot):
     for _ in range(10):
         q0, phi, roll = rng.uniform(-0.6, 0.6), rng.uniform(-np.pi, np.pi), rng.uniform(-0.5, 0.5)
         qpos = rb.rest_qpos(robot, pitch=q0, phi=phi)
-        quat = np.zeros(4)
-        mujoco.mju_mulQuat(quat, qpos[3:7].copy(), np.array([np.cos(roll / 2), np.sin(roll / 2), 0.0, 0.0]))
-        qpos[3:7] = quat
+        qpos[3:7] = rb.yaw_pitch_quat(phi, q0, roll)
         qpos[arm] = rng.uniform(-np.pi, np.pi, size=6)
         q = jnp.asarray(np.concatenate([[q0], qpos[arm]]))
         h, fd = 1e-6, []

@@ -197,12 +197,15 @@ def pitch_yaw(quat: jax.Array) -> tuple[jax.Array, jax.Array]:
     return q0, phi
 
 
-def yaw_pitch_quat(phi: jax.Array | float, q0: jax.Array | float) -> np.ndarray:
-    """Quaternion of Rz(phi) Ry(q0), the free joint's orientation for a heading and a pitch."""
+def yaw_pitch_quat(phi: jax.Array | float, q0: jax.Array | float, roll: float = 0.0) -> np.ndarray:
+    """Quaternion of Rz(phi) Ry(q0) Rx(roll), the free joint's orientation for a heading, a pitch and
+    a roll (pitch_yaw's and Sensors.roll's Z-Y-X order)."""
     qz = np.array([np.cos(phi / 2), 0.0, 0.0, np.sin(phi / 2)])
     qy = np.array([np.cos(q0 / 2), 0.0, np.sin(q0 / 2), 0.0])
     out = np.zeros(4)
     mujoco.mju_mulQuat(out, qz, qy)
+    if roll:
+        mujoco.mju_mulQuat(out, out.copy(), np.array([np.cos(roll / 2), np.sin(roll / 2), 0.0, 0.0]))
     return out
 
 
