@@ -47,10 +47,11 @@ case "$1" in
   hybrid)  # the hybrid against CMA-ES alone on the GPU default's task over its first HYBRID_HORIZON s:
     # RUNS of method:seed in order, GENS_<method> generations each; run directories tarred into $OUT
     mkdir -p /tmp/hybrid
+    per_gen=$(python3 -c "from tune import config as C; print(C.GPU_POPSIZE * (1 + C.GPU_PARTNERS))")  # rollouts
     for r in ${RUNS:-hybrid:0 cmaes:0 cmaes:1 hybrid:1 hybrid:2 cmaes:2}; do
       m=${r%%:*}; s=${r##*:}; g=$(eval echo \${GENS_$m:-4})
       run "${RUN_LIMIT:-400}" python3 -m tune.optimize --out "/tmp/hybrid/${m}_s$s" --method "$m" --seed "$s" \
-        --horizon "${HYBRID_HORIZON:-10}" --budget $((g * 256 * 16)) --no-evaluate --figure-horizon 1
+        --horizon "${HYBRID_HORIZON:-10}" --budget $((g * per_gen)) --no-evaluate --figure-horizon 1
       tar -czf "$OUT/hybrid_runs.tgz" -C /tmp/hybrid .
     done ;;
   tune)
