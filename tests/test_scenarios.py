@@ -76,6 +76,7 @@ def test_a_random_trajectory_set_draws_a_trajectory_per_partner():
     (S.SetSpec(names=("turning:2kg-x1.0",)), r"unknown scenario 'turning:2kg-x1.0'.*turning:<mass>kg-x<factor>-<speed>"),
     (S.SetSpec(names=("turning:0kg-x1.0-0.30",)), "unknown scenario 'turning:0kg-x1.0-0.30'"),
     (S.SetSpec(n_random=-1), "n_random must be a non-negative integer"),
+    (S.SetSpec(names=("paper-hold0s",)), r"unknown scenario 'paper-hold0s'.*paper-hold<T>s"),
 ])
 def test_bad_specs_are_one_line_errors(spec, match):
     with pytest.raises(ValueError, match=match):
@@ -123,3 +124,16 @@ def test_any_turning_carry_is_named_by_its_label():
     assert S.parse_turning("turning:2.2kg-x1.8-0.30-turn2s") == (2.2, 0.3, 1.8, 2.0)
     assert S.parse_turning("turning:2kg-x1-0.3") == (2.0, 0.3, 1.0, 1.5)
     assert S.parse_turning("paper") is None and S.parse_turning("turning:2.2kg") is None
+
+
+def test_the_papers_walk_is_named_with_a_hold_of_its_own():
+    whole, short = S.named("paper", G), S.named("paper-hold10s", G)
+    walk = float(human.duration(whole)) - human.PAPER_HOLD
+    assert float(human.duration(short)) == pytest.approx(walk + 10.0)
+    for a, b in zip(jax.tree.leaves(S.named(f"paper-hold{human.PAPER_HOLD:g}s", G)), jax.tree.leaves(whole)):
+        np.testing.assert_array_equal(a, b)
+    # the same walk, the same stop: only the last knot, the hold's end, moves
+    np.testing.assert_array_equal(np.asarray(short.v_knots), np.asarray(whole.v_knots))
+    np.testing.assert_array_equal(np.asarray(short.t_knots)[:-1], np.asarray(whole.t_knots)[:-1])
+    assert S.parse_paper_hold("paper-hold7.5s") == 7.5
+    assert S.parse_paper_hold("paper") is None and S.parse_paper_hold("paper-hold10") is None

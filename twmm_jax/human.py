@@ -145,8 +145,14 @@ def _turn() -> Scenario:
 # working gains (about 40 s after the stop: cost.settle_time).
 PAPER_HOLD = 45.0  # s
 
+
+def paper(t_hold: float = PAPER_HOLD) -> Scenario:
+    """The paper's task with a hold of t_hold s after the stop (human.PAPER_HOLD: the paper's scenario)."""
+    return transport(heading=PAPER_HEADING, t_hold=t_hold)
+
+
 SCENARIOS = {
-    "paper": lambda: transport(heading=PAPER_HEADING, t_hold=PAPER_HOLD),
+    "paper": paper,
     "stop_and_go": _stop_and_go,
     "turn": _turn,
     "slow": lambda: transport(distance=0.8, speed=0.15, t_ramp=1.5, heading=-0.15, t_hold=6.0),

@@ -70,8 +70,9 @@ def check_spec(spec: SetSpec) -> SetSpec:
     if not spec.names:
         raise ValueError("scenarios.names is empty")
     for n in spec.names:
-        if n not in human.SCENARIOS and parse_turning(n) is None:
+        if n not in human.SCENARIOS and parse_turning(n) is None and parse_paper_hold(n) is None:
             raise ValueError(f"unknown scenario {n!r} in scenarios.names; known: {', '.join(human.SCENARIOS)}, "
+                             f"{PAPER_HOLD_PREFIX}<T>s (the paper's walk, then a hold of T s) "
                              f"or {TURNING_PREFIX}<mass>kg-x<factor>-<speed>[-turn<T>s] (a carry through a "
                              f"90-degree turn, e.g. {TURNING_PREFIX}{turning_label(*TURNING_GRID[-1])})")
     if not _finite_number(spec.n_random) or int(spec.n_random) != spec.n_random or spec.n_random < 0:
@@ -230,12 +231,25 @@ def parse_turning(name: str) -> tuple[float, float, float, float] | None:
     return (mass, speed, factor, turn) if min(mass, factor, speed, turn) > 0 else None
 
 
+PAPER_HOLD_PREFIX = "paper-hold"  # 'paper-hold10s': the paper's walk with a hold of 10 s, not human.PAPER_HOLD
+_PAPER_HOLD = re.compile(re.escape(PAPER_HOLD_PREFIX) + r"(\d+(?:\.\d+)?)s")
+
+
+def parse_paper_hold(name: str) -> float | None:
+    """The hold, s, of 'paper-hold<T>s' (T > 0), else None."""
+    m = _PAPER_HOLD.fullmatch(name)
+    return float(m.group(1)) if m and float(m.group(1)) > 0 else None
+
+
 def named(name: str, gravity: float) -> human.Scenario:
-    """A scenario of scenarios.names: a human.SCENARIOS name, or 'turning:<carry>', a turning_carry
-    with its own partner and object (e.g. 'turning:2.0kg-x2.0-0.30', or
+    """A scenario of scenarios.names: a human.SCENARIOS name; 'paper-hold<T>s', the paper's walk
+    with a hold of T s after the stop instead of human.PAPER_HOLD; or 'turning:<carry>', a
+    turning_carry with its own partner and object (e.g. 'turning:2.0kg-x2.0-0.30', or
     'turning:2.2kg-x1.8-0.30-turn2s': 2.2 kg, 1.8 times Tsuji's impedance, 0.3 m/s, a 2 s turn)."""
-    carry = parse_turning(name)
-    return human.scenario(name) if carry is None else turning_carry(*carry, gravity)
+    carry, hold = parse_turning(name), parse_paper_hold(name)
+    if carry is not None:
+        return turning_carry(*carry, gravity)
+    return human.scenario(name) if hold is None else human.paper(hold)
 
 
 def turning_carries(gravity: float) -> ScenarioSet:
