@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU measurements of the README, by stage, on a machine with one GPU and no MuJoCo installed:
-#   bash benchmarks/gpu.sh core|throughput|host|sweep|hybrid|tune   (results under $OUT, default ./gpu_out)
+#   bash benchmarks/gpu.sh core|throughput|owed|host|sweep|hybrid|tune   (results under $OUT, default ./gpu_out)
 # Wheels for the device's Python (mujoco, mujoco-mjx, cma, ...) in .whl/ are installed with
 # --target, as the device's README says; each command has its own time limit and writes as it goes.
 set -u
@@ -24,12 +24,12 @@ case "$1" in
     mjx16 100; to_parquet /tmp/sweep16_f64 "$OUT/sweep16_f64.parquet"
     forward 180 1024,16384,65536 /tmp/forward.json; cp /tmp/forward.json "$OUT/"
     sweep10k 150 "$OUT/sweep10k" ;;
-  throughput)
-    forward 240 1,1024,16384,65536 "$OUT/forward.json"
-    run 70 python3 -m benchmarks.throughput --batches 1024 --horizon 1 --grad-batches "" --precision float64 \
+  throughput|owed)  # owed: the rows after the float32 forward ones (float64, the deterministic mode)
+    [ "$1" = throughput ] && forward 240 1,1024,16384,65536 "$OUT/forward.json"
+    run 90 python3 -m benchmarks.throughput --batches 1024 --horizon 1 --grad-batches "" --precision float64 \
       --out "$OUT/forward64.json"
-    run 80 python3 -m benchmarks.determinism --batch 4096 --horizon 10 --repeats 3 --out "$OUT/det_off.json"
-    run 80 python3 -m benchmarks.determinism --batch 4096 --horizon 10 --repeats 3 --deterministic --out "$OUT/det_on.json" ;;
+    run 100 python3 -m benchmarks.determinism --batch 4096 --horizon 10 --repeats 3 --out "$OUT/det_off.json"
+    run 100 python3 -m benchmarks.determinism --batch 4096 --horizon 10 --repeats 3 --deterministic --out "$OUT/det_on.json" ;;
   sweep)
     sweep10k 240 /tmp/sweep10k
     run 60 python3 -m sweeps summarize /tmp/sweep10k
