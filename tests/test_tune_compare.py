@@ -10,12 +10,12 @@ from tune import config as C
 
 
 def test_every_method_gets_the_cpu_defaults_budget():
-    cfg = C.resolve(C.defaults(gpu=False))  # 17 parameters, 864 rollouts, 9 scenarios
+    cfg = C.resolve(C.defaults(gpu=False))  # 17 parameters, 1,944 rollouts, 9 scenarios
     plan = CMP.plan(cfg, 9)
-    assert plan["gradient"] == {"starts": 12, "iterations": 8}  # CMA-ES's 4 + 3 ln 17 = 12 a generation
-    assert plan["cmaes"] == plan["random"] == {"budget": 864, "popsize": 12}
+    assert plan["gradient"] == {"starts": 12, "iterations": 18}  # CMA-ES's 4 + 3 ln 17 = 12 a generation
+    assert plan["cmaes"] == plan["random"] == {"budget": 1944, "popsize": 12}
     spent = {m: (p.get("budget") or p["starts"] * p["iterations"] * 9) for m, p in plan.items()}
-    assert set(spent.values()) == {864}
+    assert set(spent.values()) == {1944}
 
 
 def test_a_budget_between_iterations_is_rounded_down_for_all_and_too_small_is_an_error():

@@ -92,41 +92,33 @@ TUNE_DEFAULTS: dict[str, Any] = {
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
 PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
-# The CPU's size: CMA-ES on MuJoCo's C engine over the paper's whole scenario with six randomised
-# partners, each carrying its own drawn trajectory (scenarios.random_trajectory: creeps to 0.45 m/s
-# carries, half of them turning) over its own length, 8 generations of 12; judged by tune.evaluate
-# on the whole scenario, the held-out set and the partner range. Drawn, not the paper's walk, since
-# the yaw following (d8d98ad): on the walk the search's gains fell in the partner range's fast
-# 2.5 kg carry and the held-out 0.5 m/s one, which no walk asks for; drawn, they fell nowhere
-# (docs/tuning.md, "The CPU default"). Before the yaw following drawn partners did worse at this budget.
-# Eight: what the 15 minutes asked hold on this 2-core machine in a fast hour since the buckets share
-# one host loop (c_loop.over_sets, benchmarks/NOTES.md 11). Before it seven did (13.4 minutes; nine,
-# before the balance guard's reference rollouts, took 17.6 in a slow hour); in a slow hour neither
-# fits (docs/tuning.md, "The CPU default").
-# The whole scenario, not its first 20 s: gains tuned on 20 s fell after them (at 26.9 s on the
-# paper's scenario; docs/tuning.md, "The CPU default"). MJX's gradient on this CPU runs at ~1 % of the C
-# engine's speed (docs/tuning.md).
-# Both sizes' searches price the balance deviation 2.5x harder than LossWeights' 0.05 rad: at 0.02 rad
-# the GPU's search kept the working gains' balance and transferred better held out (docs/gpu.md),
-# and so did the CPU's once the stability term left a fall's frozen rows out (600eba5): one run each
-# at 3203a97, 0.05 rad gave twice the working gains' balance deviation everywhere, 0.02 rad less
-# than theirs everywhere and more of the force saving on the paper's scenario (docs/tuning.md, "The CPU default").
-# And both guard the balance (cost.LossWeights.guard): at 0.02 rad alone, the CPU default's search at
-# 62f14b6 still bought the force with it (0.0139 rad against the working gains' 0.0055 on the
-# paper's scenario, a limit cycle in k through the hold: docs/tuning.md, "The CPU default"). The guard
-# holds each training scenario's deviation under the base gains' own: 10 % over it costs 3.2, as
-# much as that run's whole force saving on the paper's scenario (17.5 to 1.9 N RMS: 3.1), so a
-# candidate that balances worse than the base ranks behind one that does not.
+# The CPU's size: CMA-ES on MuJoCo's C engine, 18 generations of 12 candidates, on the paper's walk
+# with a 10 s hold after the stop (scenarios.named's 'paper-hold10s'), two brisk turning carries with
+# heavy objects and stiff partners, and six randomised partners, each carrying its own drawn
+# trajectory (scenarios.random_trajectory: creeps to 0.45 m/s carries, half of them turning); judged
+# by tune.evaluate on the paper's whole scenario (its 45 s hold), the held-out set, the partner range
+# and its turning carries. Why (docs/tuning.md, "The CPU default"):
+# - every training scenario about 15 s long: the paper's whole 50 s, stepped by its 12 candidates
+#   alone for 35 s after the others stopped, cost half of a generation. With its hold cut to 10 s
+#   (still long enough to price the reconfiguration after the stop) a generation costs about half,
+#   and the 15 minutes hold 18 generations instead of 8: seed 0 then saved 82 % on the paper's
+#   whole scenario and 55 % held out, against 70 % and 11 % at 8 generations on the whole scenario.
+# - the drawn partners, not the paper's walk for all: tuned on the walk, gains fell in the partner
+#   range's fast 2.5 kg carry and a held-out 0.5 m/s one, which no walk asks for.
+# - the two turning carries (off the grid tune.evaluate judges): heavy objects, stiff partners and
+#   brisk turns are where gain sets fall, and six drawn partners meet them only by chance.
+# MJX's gradient on this CPU runs at ~1 % of the C engine's speed.
+# Both sizes' searches price the balance deviation 2.5x harder than LossWeights' 0.05 rad and guard
+# it (cost.LossWeights.guard): each training scenario's deviation is held under the base gains'
+# own, 10 % over it costing 3.2, about a whole force saving on the paper's scenario. Without them
+# the searches bought force with balance (twice the working gains' deviation at 0.05 rad; a limit
+# cycle in k through the hold at 0.02 rad without the guard).
 SEARCH_WEIGHTS = {"balance_scale": 0.02, "guard": 30.0}
-CPU_PARTNERS = 6
-# Two brisk turning carries with heavy objects and stiff partners beside the paper's scenario, off
-# the grid tune.evaluate judges (its `turning` group): trained without them, the CPU default's gains
-# fell in the grid's 3 s turn with 2 kg and a stiff partner and saved 2 % held out and 1 % on the
-# partner range; with them (seed 0, one run each) they fell in none of the 18 and saved 11 % and
-# 21 % (docs/tuning.md, "The CPU default"). Eight generations of them all: 864 rollouts.
-CPU_NAMES = ["paper", "turning:2.2kg-x1.8-0.30-turn2s", "turning:1.8kg-x2.0-0.35"]
+CPU_PARTNERS, CPU_GENERATIONS = 6, 18
+CPU_POPSIZE = 12  # CMA-ES's own 4 + 3 ln d for the 17 default parameters (tune.popsize 0)
+CPU_NAMES = ["paper-hold10s", "turning:2.2kg-x1.8-0.30-turn2s", "turning:1.8kg-x2.0-0.35"]
 CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64",
-                     "budget": 8 * 12 * (len(CPU_NAMES) + CPU_PARTNERS), "start_spread": 0.5},
+                     "budget": CPU_GENERATIONS * CPU_POPSIZE * (len(CPU_NAMES) + CPU_PARTNERS), "start_spread": 0.5},
             "weights": SEARCH_WEIGHTS,
             "scenarios": {"names": CPU_NAMES, "n_random": CPU_PARTNERS, "trajectories": "random", **PARTNERS},
             "evaluate": {"n_random": 2}}
