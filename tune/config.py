@@ -101,8 +101,9 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # - every training scenario about 15 s long: the paper's whole 50 s, stepped by its 12 candidates
 #   alone for 35 s after the others stopped, cost half of a generation. With its hold cut to 10 s
 #   (still long enough to price the reconfiguration after the stop) a generation costs about half,
-#   and the 15 minutes hold 18 generations instead of 8: seed 0 then saved 82 % on the paper's
-#   whole scenario and 55 % held out, against 70 % and 11 % at 8 generations on the whole scenario.
+#   and the 15 minutes hold 18 generations instead of 8. The result is still a draw of the search:
+#   seeds 0 to 3 saved 50, 84, 21 and 96 % on the paper's whole scenario and +27, -46, -1 and -73 %
+#   held out, against 70, 72, 21 and 79 % and -11, -8, -1 and -5 % at 8 generations on it.
 # - the drawn partners, not the paper's walk for all: tuned on the walk, gains fell in the partner
 #   range's fast 2.5 kg carry and a held-out 0.5 m/s one, which no walk asks for.
 # - the two turning carries (off the grid tune.evaluate judges): heavy objects, stiff partners and
