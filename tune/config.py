@@ -116,7 +116,14 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # cycle in k through the hold at 0.02 rad without the guard).
 SEARCH_WEIGHTS = {"balance_scale": 0.02, "guard": 30.0}
 CPU_PARTNERS, CPU_GENERATIONS = 6, 18
-CPU_POPSIZE = 12  # CMA-ES's own 4 + 3 ln d for the 17 default parameters (tune.popsize 0)
+
+
+def cmaes_popsize(d: int) -> int:
+    """CMA-ES's own population for d parameters, 4 + 3 ln d (tune.popsize 0)."""
+    return 4 + int(3 * math.log(d))
+
+
+CPU_POPSIZE = cmaes_popsize(len(DEFAULT_PARAMS))  # 12 for the 17 default parameters (tune.popsize 0)
 CPU_NAMES = ["paper-hold10s", "turning:2.2kg-x1.8-0.30-turn2s", "turning:1.8kg-x2.0-0.35"]
 CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64",
                      "budget": CPU_GENERATIONS * CPU_POPSIZE * (len(CPU_NAMES) + CPU_PARTNERS), "start_spread": 0.5},

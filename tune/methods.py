@@ -5,7 +5,6 @@ steps on each generation's best candidate. Each advances one iteration at a time
 that pickles, so a run can stop and resume anywhere between iterations."""
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple
 
 import jax
@@ -13,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from tune import config as C
 from tune import problem as PR
 from tune.problem import Problem
 
@@ -32,7 +32,7 @@ def population_size(method: str, t: dict[str, Any], d: int) -> int:
     default 4 + 3 ln d)."""
     if method == "gradient":
         return t["starts"]
-    return t["popsize"] or 4 + int(3 * math.log(d))
+    return t["popsize"] or C.cmaes_popsize(d)
 
 
 def iterations_for(method: str, t: dict[str, Any], d: int, n_scenarios: int) -> int:

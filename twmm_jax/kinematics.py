@@ -813,10 +813,12 @@ def chain_mass_matrix(geom: Geometry, q: jax.Array) -> jax.Array:
     return _stack(m, _dtype(q))
 
 
-def _gravity_torques(geom: Geometry, c: Chain) -> list:
+def _gravity_torques(geom: Geometry, c: Chain, up: list | None = None) -> list:
+    """g sum_i m_i (up . column j of link i's COM Jacobian); up None: Sigma_R's z (its z entries alone)."""
     jac = _com_jacobian(c)
     g, masses = _entries(geom.gravity), _entries(geom.link_mass)
-    return [_mul(g, _add(*[_mul(masses[i], jac[i][j][2]) for i in range(len(LINK_FRAME))]))
+    along = (lambda col: col[2]) if up is None else (lambda col: _add(*[_mul(up[k], col[k]) for k in range(3)]))  # noqa: E731
+    return [_mul(g, _add(*[_mul(masses[i], along(jac[i][j])) for i in range(len(LINK_FRAME))]))
             for j in range(len(CHAIN_JOINTS))]
 
 
@@ -834,20 +836,12 @@ def rolled_up(q0: jax.Array, roll: jax.Array) -> list:
     return [s0 * c0 * (cr - 1.0), sr * c0, s0 * s0 + c0 * c0 * cr]
 
 
-def _rolled_gravity_torques(geom: Geometry, c: Chain, roll: jax.Array) -> list:
-    up = rolled_up(c.q[0], roll)
-    jac = _com_jacobian(c)
-    g, masses = _entries(geom.gravity), _entries(geom.link_mass)
-    return [_mul(g, _add(*[_mul(masses[i], _add(*[_mul(up[k], jac[i][j][k]) for k in range(3)]))
-                           for i in range(len(LINK_FRAME))]))
-            for j in range(len(CHAIN_JOINTS))]
-
-
 def rolled_gravity_torques(geom: Geometry, q: jax.Array, roll: jax.Array) -> jax.Array:
     """gravity_torques with the body rolled by `roll` (the IMU's, rad): rows 1..6 (the arm's joints)
     are dU/dq of U = g sum_i m_i up . com_i, up = rolled_up(q0, roll); row 0 holds the same sum over
     q0's column, without up's own dependence on q0 (the RTOB reads rows 1..4 only)."""
-    return _stack(_rolled_gravity_torques(geom, chain(geom, q), roll), _dtype(q))
+    c = chain(geom, q)
+    return _stack(_gravity_torques(geom, c, rolled_up(c.q[0], roll)), _dtype(q))
 
 
 def matvec(m: jax.Array, v: jax.Array) -> jax.Array:
