@@ -45,13 +45,14 @@ case "$1" in
     run 50 python3 -m sweeps summarize /tmp/sweep10k
     cp /tmp/sweep10k/_summary/pareto.png "$OUT/" 2>>"$log"; to_parquet /tmp/sweep10k "$OUT/sweep10k.parquet" ;;
   hybrid)  # the hybrid against CMA-ES alone on the GPU default's task over its first HYBRID_HORIZON s:
-    # RUNS of method:seed in order, GENS_<method> generations each; run directories tarred into $OUT
+    # RUNS of method:seed in order, GENS_<method> generations each, HYBRID_ARGS added to the hybrid's runs
+    # (e.g. "--optimizer sgd"); run directories tarred into $OUT
     mkdir -p /tmp/hybrid
-    per_gen=$(python3 -c "from tune import config as C; print(C.GPU_POPSIZE * (1 + C.GPU_PARTNERS))")  # rollouts
+    per_gen=$(python3 -c "from tune import config as C; print(C.GPU_POPSIZE * (1 + C.GPU_PARTNERS))" | tail -1)  # rollouts (mjx prints on import)
     for r in ${RUNS:-hybrid:0 cmaes:0 cmaes:1 hybrid:1 hybrid:2 cmaes:2}; do
-      m=${r%%:*}; s=${r##*:}; g=$(eval echo \${GENS_$m:-4})
+      m=${r%%:*}; s=${r##*:}; g=$(eval echo \${GENS_$m:-4}); extra=""; [ "$m" = hybrid ] && extra=${HYBRID_ARGS:-}
       run "${RUN_LIMIT:-400}" python3 -m tune.optimize --out "/tmp/hybrid/${m}_s$s" --method "$m" --seed "$s" \
-        --horizon "${HYBRID_HORIZON:-10}" --budget $((g * per_gen)) --no-evaluate --figure-horizon 1
+        --horizon "${HYBRID_HORIZON:-10}" --budget $((g * per_gen)) --no-evaluate --figure-horizon 1 $extra
       tar -czf "$OUT/hybrid_runs.tgz" -C /tmp/hybrid .
     done ;;
   tune)
