@@ -160,6 +160,30 @@ def test_unlimited_actuators_are_never_clipped(robot):
     np.testing.assert_array_equal(np.asarray(controller_lib.saturate(tau, plant.ctrl_low, plant.ctrl_high)), np.asarray(tau))
 
 
+def test_the_controller_saturates_at_the_rated_torques_where_the_plant_has_none(robot):
+    """Design.torque_limit: 'rated' (the default) bounds the ideal robot's torques at the MJCF's
+    ctrlrange, which the modelled robot enforces; 'plant' leaves them unbounded there (the paper's
+    model); on the modelled robot the two are the same limits."""
+    from twmm_jax import robot as rb
+
+    ideal = controller_lib.plant_from_robot(rb.load(variant="ideal"))
+    modelled = controller_lib.plant_from_robot(robot)
+    rated = controller_lib.Design()
+    np.testing.assert_array_equal(np.asarray(ideal.rated_high), robot.mj_model.actuator_ctrlrange[:, 1])
+    for plant in (ideal, modelled):
+        low, high = controller_lib.torque_limits(plant, rated)
+        np.testing.assert_array_equal(np.asarray(low), np.asarray(modelled.ctrl_low))
+        np.testing.assert_array_equal(np.asarray(high), np.asarray(modelled.ctrl_high))
+    low, high = controller_lib.torque_limits(ideal, controller_lib.Design(torque_limit="plant"))
+    assert np.all(np.isinf(np.asarray(low))) and np.all(np.isinf(np.asarray(high)))
+    tau = jnp.array([1e4, -1e4, 500.0, 0.0, 0.0, 0.0])
+    clipped = np.asarray(controller_lib.saturate(tau, *controller_lib.torque_limits(ideal, rated)))
+    np.testing.assert_array_equal(clipped[2:], [60.0, 0.0, 0.0, 0.0])
+    assert np.abs(clipped[:2]).max() == robot.mj_model.actuator_ctrlrange[0, 1]
+    with pytest.raises(ValueError, match="unknown torque_limit 'none'"):
+        controller_lib.check_design(controller_lib.Design(torque_limit="none"))
+
+
 def test_the_rtobs_rolled_gravity_is_mujocos_holding_torque_on_a_rolled_body(robot):
     """Design.rtob_gravity: at rest on a body rolled 0.2 rad, the torques that hold the arm
     (mj_rne's gravity, qfrc_bias at zero velocity) are what the 'roll' model explains, so its RTOB

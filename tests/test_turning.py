@@ -1,6 +1,7 @@
 """turning.py: the wheels' floor contact read from a qpos (against
 mj_forward's contacts), the roll of the body, and bad input answered by a one-line error; the
-controller's turn bound (Design.turn_limit) on a carry that diverges without it."""
+controller's turn bound (Design.turn_limit) and rated torques (Design.torque_limit), each on a
+carry that diverges without it."""
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -25,11 +26,31 @@ def test_the_turn_bound_keeps_the_ideal_robot_from_diverging():
     one = lambda tree: jax.tree.map(lambda x: jnp.asarray(x)[None], tree)  # noqa: E731
     out = {}
     for limit in (float("inf"), "auto"):
-        run = c_loop.make_batch_rollout(robot, n, controller=ctl.make(robot, ctl.Design(turn_limit=limit)))
+        design = ctl.Design(turn_limit=limit, torque_limit="plant")  # the paper's unlimited torques either way
+        run = c_loop.make_batch_rollout(robot, n, controller=ctl.make(robot, design))
         out[limit] = jax.tree.map(lambda x: np.asarray(x)[0], run(one(P.as_arrays(P.TABLE_IV)), one(sc)))
     assert out[float("inf")].diverged[-1]
     assert not out["auto"].fallen.any()
     assert np.all(np.isfinite(out["auto"].qpos))
+
+
+def test_rated_torques_keep_the_ideal_robot_from_diverging_in_the_air():
+    """The working gains through the stiff partner's 2 kg, 3 s turn on the ideal robot: the pull
+    lifts both wheels, and with the plant's unlimited torques (the paper's model) the wheels' and
+    the arm's torques grow every step until the simulation diverges (NaN) near 8.6 s; saturated at
+    the rated torques (the default) the robot falls instead, its state finite."""
+    robot = rb.load(variant="ideal")
+    sc = S.named("turning:2.0kg-x2.0-0.30-turn3s", float(robot.geometry.gravity))
+    n = sim.n_steps_for(robot, 9.0)
+    one = lambda tree: jax.tree.map(lambda x: jnp.asarray(x)[None], tree)  # noqa: E731
+    out = {}
+    for torques in ("plant", "rated"):
+        run = c_loop.make_batch_rollout(robot, n, controller=ctl.make(robot, ctl.Design(torque_limit=torques)))
+        out[torques] = jax.tree.map(lambda x: np.asarray(x)[0], run(one(P.as_arrays(P.PAPER)), one(sc)))
+    assert out["plant"].diverged[-1]
+    assert not out["rated"].diverged.any()
+    assert np.all(np.isfinite(out["rated"].qpos))
+    assert np.abs(out["rated"].ctrl).max() <= robot.mj_model.actuator_ctrlrange.max()
 
 
 def test_wheel_contacts_at_rest_and_lifted(robot):
@@ -64,6 +85,7 @@ def test_roll_of_a_body_turned_about_its_x_axis():
     (["--turn-limit", "0"], "--turn-limit takes auto, inf or positive numbers (rad/s^2), comma-separated, got '0'"),
     (["--turn-limit", "20,x"], "--turn-limit takes auto, inf or positive numbers"),
     (["--rtob-gravity", "tilted"], "--rtob-gravity takes upright or roll, comma-separated, got 'tilted'"),
+    (["--torque-limit", "rated,none"], "--torque-limit takes rated or plant, comma-separated, got 'rated,none'"),
 ])
 def test_bad_input_is_one_line(capsys, argv, message):
     assert TU.main(argv) == 2

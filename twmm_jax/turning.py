@@ -7,13 +7,14 @@
     python -m twmm_jax.turning --variant ideal --set follow_m=1e6   # every gain set with a value changed
     python -m twmm_jax.turning --turn-limit inf,50,20,10 --out docs/turning_limits.csv   # the turn's bound
     python -m twmm_jax.turning --rtob-gravity upright,roll --out docs/turning_rtob.csv  # the RTOB's gravity
+    python -m twmm_jax.turning --torque-limit plant,rated --out docs/turning_torques.csv  # rated torques
 
 Each carry: at rest 1 s, speed up over 1 s to `speed` along W X, 1.5 s on, turn to W Y over
 `turn` s, 1 s on, stop over 1 s, hold 3 s; the partner's impedance a factor of Tsuji's, the object
 `mass` kg. The grid is the partner range the tuner states: 0.5 to 2 kg at 0.3 m/s and 2.5 kg at
 0.2 m/s, partners of half, once and twice Tsuji's impedance, a 1.5 s turn (and a 3 s one for 2 kg),
 each with the working paper gains, Table IV's and the CPU default's tuned gains
-(`docs/tune_cpu_8gen/best_params.json`, or `--tuned FILE`), in MuJoCo's C engine, float64.
+(`docs/tune_cpu_seeds/seed0/best_params.json`, or `--tuned FILE`), in MuJoCo's C engine, float64.
 The carries are scenarios.TURNING_GRID (scenarios.turning_carry); tune.evaluate judges every run
 on them too (its `turning` group).
 
@@ -26,17 +27,21 @@ contact depth, rates and torques, the pitch, its rate and its command, the objec
 controller estimates it, k, V, the human force and the body's roll. `--turn-limit` sets the
 controller's bound on the turn's acceleration reference (controller.Design.turn_limit; inf: eq. 34
 as printed), one grid per value; `--rtob-gravity` the gravity in the RTOB's model of the arm
-(controller.Design.rtob_gravity: the body upright, the paper's, or rolled by the IMU's roll).
+(controller.Design.rtob_gravity: the body upright, the paper's, or rolled by the IMU's roll);
+`--torque-limit` the limits the controller saturates at (controller.Design.torque_limit: the
+actuators' rated torques, the default, or the plant's own, none on the ideal robot as the paper
+assumes).
 """
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import pathlib
 import sys
 import time
 
-TUNED = pathlib.Path(__file__).resolve().parent.parent / "docs" / "tune_cpu_8gen" / "best_params.json"
+TUNED = pathlib.Path(__file__).resolve().parent.parent / "docs" / "tune_cpu_seeds" / "seed0" / "best_params.json"
 
 
 def gain_sets(tuned_path: pathlib.Path, overrides: dict | None = None) -> dict:
@@ -129,10 +134,22 @@ def parse_gravities(text: str) -> list[str]:
     ValueError naming the text."""
     from twmm_jax.control import controller as ctl
 
-    gravities = [x.strip() for x in text.split(",")]
-    if not gravities or any(g not in ctl.RTOB_GRAVITY for g in gravities):
-        raise ValueError(f"--rtob-gravity takes {' or '.join(ctl.RTOB_GRAVITY)}, comma-separated, got {text!r}")
-    return gravities
+    return _parse_choices(text, "--rtob-gravity", ctl.RTOB_GRAVITY)
+
+
+def parse_torque_limits(text: str) -> list[str]:
+    """'rated,plant' -> ['rated', 'plant']: each one of controller.TORQUE_LIMITS, else a one-line
+    ValueError naming the text."""
+    from twmm_jax.control import controller as ctl
+
+    return _parse_choices(text, "--torque-limit", ctl.TORQUE_LIMITS)
+
+
+def _parse_choices(text: str, flag: str, known: tuple[str, ...]) -> list[str]:
+    picked = [x.strip() for x in text.split(",")]
+    if any(x not in known for x in picked):
+        raise ValueError(f"{flag} takes {' or '.join(known)}, comma-separated, got {text!r}")
+    return picked
 
 
 def traces(robot, sets, carries, decimation: int | None = None, controller=None):
@@ -149,16 +166,16 @@ def traces(robot, sets, carries, decimation: int | None = None, controller=None)
 
 
 def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, decimation: int | None = None,
-        turn_limit: float | str = "auto", rtob_gravity: str = "upright"):
+        turn_limit: float | str = "auto", rtob_gravity: str = "upright", torque_limit: str = "rated"):
     """The grid's traces on one robot variant: (robot, carries, gain names, Trace with axes (gains,
-    carries), the bound on |phi''_ref| the controller used). turn_limit, rtob_gravity: those of
-    controller.Design."""
+    carries), the bound on |phi''_ref| the controller used). turn_limit, rtob_gravity, torque_limit:
+    those of controller.Design."""
     from twmm_jax import robot as rb
     from twmm_jax import scenarios as S
     from twmm_jax.control import controller as ctl
 
     robot = rb.load(variant=variant)
-    design = ctl.Design(turn_limit=turn_limit, rtob_gravity=rtob_gravity)
+    design = ctl.Design(turn_limit=turn_limit, rtob_gravity=rtob_gravity, torque_limit=torque_limit)
     g = float(robot.geometry.gravity)
     carries = {S.turning_label(*c): S.turning_carry(*c, g) for c in S.TURNING_GRID}
     gains = gain_sets(tuned_path, overrides)
@@ -166,7 +183,8 @@ def run(variant: str, tuned_path: pathlib.Path, overrides: dict | None = None, d
     return robot, carries, list(gains), trace, ctl.turn_limit_for(ctl.plant_from_robot(robot), design)
 
 
-def table(robot, variant, carries, gains, trace, dt, turn_limit: float, rtob_gravity: str = "upright"):
+def table(robot, variant, carries, gains, trace, dt, turn_limit: float, rtob_gravity: str = "upright",
+          torque_limit: str = "rated"):
     import numpy as np
 
     from twmm_jax import human
@@ -184,7 +202,8 @@ def table(robot, variant, carries, gains, trace, dt, turn_limit: float, rtob_gra
             airborne = np.isnan(contact).all(axis=1) & upright
             row_dt = float(tr["t"][1] - tr["t"][0])
             rows.append({
-                "variant": variant, "turn_limit": turn_limit, "rtob_gravity": rtob_gravity, "gains": gname, "carry": cname,
+                "variant": variant, "turn_limit": turn_limit, "rtob_gravity": rtob_gravity, "torque_limit": torque_limit,
+                "gains": gname, "carry": cname,
                 "fell_at": float(tr["t"][np.argmax(fell)]) if fell.any() else None,
                 "diverged": bool(tr["diverged"].any()),
                 "force_rms": float(np.sqrt(np.mean(f[upright] ** 2))) if upright.any() else float("nan"),
@@ -210,17 +229,20 @@ def format_rows(rows) -> str:
 
 
 def format_summary(rows) -> str:
-    """Per robot variant, turn bound, RTOB gravity and gain set: the carries, falls, divergences and lift-offs."""
+    """Per robot variant, turn bound, RTOB gravity, torque limit and gain set: the carries, falls,
+    divergences and lift-offs."""
     groups: dict = {}
     for r in rows:
-        g = groups.setdefault((r["variant"], r["turn_limit"], r["rtob_gravity"], r["gains"]), [0, 0, 0, 0])
+        key = (r["variant"], r["turn_limit"], r["rtob_gravity"], r["torque_limit"], r["gains"])
+        g = groups.setdefault(key, [0, 0, 0, 0])
         g[0] += 1
         g[1] += r["fell_at"] is not None
         g[2] += r["diverged"]
         g[3] += r["wheel_lift_at"] is not None
-    out = [f"{'variant':<9}{'turn lim':>8}  {'RTOB':<8}{'gains':<10}{'carries':>8}{'falls':>6}{'diverged':>9}{'a wheel off':>12}"]
-    for (variant, limit, gravity, gains), (n, falls, div, lifts) in groups.items():
-        out.append(f"{variant:<9}{limit:8g}  {gravity:<8}{gains:<10}{n:8d}{falls:6d}{div:9d}{lifts:12d}")
+    out = [f"{'variant':<9}{'turn lim':>8}  {'RTOB':<8}{'torques':<8}{'gains':<10}{'carries':>8}{'falls':>6}"
+           f"{'diverged':>9}{'a wheel off':>12}"]
+    for (variant, limit, gravity, torques, gains), (n, falls, div, lifts) in groups.items():
+        out.append(f"{variant:<9}{limit:8g}  {gravity:<8}{torques:<8}{gains:<10}{n:8d}{falls:6d}{div:9d}{lifts:12d}")
     return "\n".join(out)
 
 
@@ -280,6 +302,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rtob-gravity", default="upright", metavar="G[,G...]",
                     help="the gravity in the RTOB's model: upright (the default, the paper's) or roll (the IMU's); "
                          "several: one grid each")
+    ap.add_argument("--torque-limit", default="rated", metavar="T[,T...]",
+                    help="the limits the controller saturates at: rated (the default: the actuators' rated "
+                         "torques) or plant (the plant's own: none on the ideal robot); several: one grid each")
     ap.add_argument("--out", default=None, help="write the table as CSV here")
     args = ap.parse_args(argv)
     try:
@@ -287,6 +312,7 @@ def main(argv=None) -> int:
         span = None if args.trace_span is None else parse_span(args.trace_span)
         limits = parse_limits(args.turn_limit)
         gravities = parse_gravities(args.rtob_gravity)
+        torque_limits = parse_torque_limits(args.torque_limit)
         if args.decimation is not None and args.decimation < 1:
             raise ValueError(f"--decimation must be a positive number of steps, got {args.decimation}")
     except ValueError as e:
@@ -306,16 +332,15 @@ def main(argv=None) -> int:
 
     precision.set_precision("float64")
     rows = []
-    for limit in limits:
-        for gravity in gravities:
-            for variant in (("modelled", "ideal") if args.variant == "both" else (args.variant,)):
-                t0 = time.perf_counter()
-                robot, carries, gains, trace, bound = run(variant, tuned, overrides, args.decimation, limit, gravity)
-                rows += table(robot, variant, carries, gains, trace, robot.dt, bound, gravity)
-                print(f"{variant}: {len(gains)} gain sets x {len(carries)} carries in {time.perf_counter() - t0:.0f} s",
-                      file=sys.stderr)
-                if args.trace:
-                    print_trace(robot, carries, gains, trace, args.trace, args.trace_gains, span)
+    for limit, gravity, torques in itertools.product(limits, gravities, torque_limits):
+        for variant in (("modelled", "ideal") if args.variant == "both" else (args.variant,)):
+            t0 = time.perf_counter()
+            robot, carries, gains, trace, bound = run(variant, tuned, overrides, args.decimation, limit, gravity, torques)
+            rows += table(robot, variant, carries, gains, trace, robot.dt, bound, gravity, torques)
+            print(f"{variant}: {len(gains)} gain sets x {len(carries)} carries in {time.perf_counter() - t0:.0f} s",
+                  file=sys.stderr)
+            if args.trace:
+                print_trace(robot, carries, gains, trace, args.trace, args.trace_gains, span)
     print(format_rows(rows))
     print()
     print(format_summary(rows))

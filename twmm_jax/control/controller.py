@@ -28,9 +28,12 @@ class Plant(NamedTuple):
     dt: float  # control period = simulation timestep, s
     ctrl_low: jax.Array  # (6,) torque limits of [wheel_r, wheel_l, q1..q4], N m (-inf: none)
     ctrl_high: jax.Array
+    rated_low: jax.Array  # (6,) the actuators' rated torques, the MJCF's ctrlrange as written, N m (-inf: none),
+    rated_high: jax.Array  # also where the plant takes more (the ideal robot): Design.torque_limit
 
 
 RTOB_GRAVITY = ("upright", "roll")  # Design.rtob_gravity
+TORQUE_LIMITS = ("rated", "plant")  # Design.torque_limit
 SATURATIONS = ("balance_first", "per_joint")
 # The bound on |phi''_ref| that Design.turn_limit = "auto" sets where the wheels have no torque limit
 # (the ideal robot), rad/s^2: of the values `python -m twmm_jax.turning --turn-limit inf,50,20,10` tries
@@ -62,12 +65,19 @@ class Design(NamedTuple):
       (kinematics.rolled_gravity_torques). Not in the paper: once the partner's pull lifts a wheel
       the body rolls, the upright model reads the arm's sideways weight as the human's pull, and
       the impedance yields to it (docs/fidelity.md, "The RTOB on a rolled body").
+    torque_limit: the limits the controller saturates its torques at (torque_limits). 'rated' (the
+      default): the actuators' rated torques, the MJCF's ctrlrange, also on a plant that takes more
+      (the ideal robot); 'plant': the plant's own limits only, none on the ideal robot (the paper's
+      model: a controller without limits). The two are one on the modelled robot. Not in the paper:
+      on the ideal robot, once both wheels leave the floor, unlimited wheel and arm torques grow
+      every step until the simulation diverges (docs/fidelity.md, "Rated torques on the ideal robot").
     """
 
     manipulability: str = "det"
     saturation: str = "balance_first"
     turn_limit: float | str = "auto"
     rtob_gravity: str = "upright"
+    torque_limit: str = "rated"
 
 
 def check_design(design: Design) -> Design:
@@ -82,7 +92,16 @@ def check_design(design: Design) -> Design:
         raise ValueError(f"turn_limit must be 'auto', inf or a positive number of rad/s^2, got {limit!r}")
     if design.rtob_gravity not in RTOB_GRAVITY:
         raise ValueError(f"unknown rtob_gravity {design.rtob_gravity!r}; known: {', '.join(RTOB_GRAVITY)}")
+    if design.torque_limit not in TORQUE_LIMITS:
+        raise ValueError(f"unknown torque_limit {design.torque_limit!r}; known: {', '.join(TORQUE_LIMITS)}")
     return design
+
+
+def torque_limits(plant: "Plant", design: Design) -> tuple[jax.Array, jax.Array]:
+    """The (low, high) torques the controller saturates at under `design` (Design.torque_limit)."""
+    if design.torque_limit == "plant":
+        return plant.ctrl_low, plant.ctrl_high
+    return jnp.maximum(plant.ctrl_low, plant.rated_low), jnp.minimum(plant.ctrl_high, plant.rated_high)
 
 
 def turn_limit_for(plant: "Plant", design: Design) -> float:
@@ -151,10 +170,15 @@ def plant_from_robot(robot: Robot) -> Plant:
     """The controller's knowledge of the robot, read off the model (an unlimited actuator: +-inf)."""
     m = robot.mj_model
     limited = np.asarray(m.actuator_ctrllimited, bool)
-    rng = np.where(limited[:, None], np.asarray(m.actuator_ctrlrange), [-np.inf, np.inf])
-    if limited[0] != limited[1] or not np.allclose(rng[0], rng[1]) or rng[0, 0] != -rng[0, 1]:
-        raise ValueError(f"the two wheels need the same symmetric torque limit, got {rng[:2].tolist()}")
-    return Plant(geometry=robot.geometry, dt=robot.dt, ctrl_low=jnp.asarray(rng[:, 0]), ctrl_high=jnp.asarray(rng[:, 1]))
+    written = np.asarray(m.actuator_ctrlrange, float)
+    given = written[:, 0] < written[:, 1]  # a ctrlrange in the MJCF (the ideal variant keeps it, unenforced)
+    rated = np.where(given[:, None], written, [-np.inf, np.inf])
+    rng = np.where(limited[:, None], written, [-np.inf, np.inf])
+    for name, r in (("torque limit", rng), ("rated torque", rated)):
+        if not np.allclose(r[0], r[1], equal_nan=True) or r[0, 0] != -r[0, 1]:
+            raise ValueError(f"the two wheels need the same symmetric {name}, got {r[:2].tolist()}")
+    return Plant(geometry=robot.geometry, dt=robot.dt, ctrl_low=jnp.asarray(rng[:, 0]), ctrl_high=jnp.asarray(rng[:, 1]),
+                 rated_low=jnp.asarray(rated[:, 0]), rated_high=jnp.asarray(rated[:, 1]))
 
 
 def _rates(s: Sensors) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -252,8 +276,8 @@ def _step(plant: Plant, design: Design, params: Params, state: ControllerState, 
     dob, tau_dis = observers.dob_update(state.dob, state.tau, rates, jn, params.g_dob, plant.dt)
     qdd_ref = jnp.concatenate([base_ref.wheel_qdd_ref, arm_ref.qdd_ref])
     tau_ref = observers.dob_torque(qdd_ref, jn, tau_dis)
-    tau = saturate(tau_ref, plant.ctrl_low.astype(tau_ref.dtype), plant.ctrl_high.astype(tau_ref.dtype),
-                   design.saturation)
+    low, high = torque_limits(plant, design)
+    tau = saturate(tau_ref, low.astype(tau_ref.dtype), high.astype(tau_ref.dtype), design.saturation)
 
     new_state = state._replace(dob=dob, rob=rob, tau=tau, load=load)
     info = Info(
