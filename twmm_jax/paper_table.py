@@ -1,7 +1,8 @@
 """python -m twmm_jax.paper_table: what the paper's system does as printed, reading by reading.
 
 One row per {V reading: sqrt, det} x {robot: modelled limits, ideal (no torque limit, no slip)} x
-{gains: Table IV, the working gains}, on the paper's scenario, MuJoCo's C engine in float64
+{gains: Table IV, the working gains}, the controller as printed (eq. 34 unbounded, no torque limit
+but the plant's: controller.Design's turn_limit = inf, torque_limit = "plant"), on the paper's scenario, MuJoCo's C engine in float64
 (which agrees with MJX to ~1e-15 there): whether and when it fell, the RMS and peak human force,
 the time from the stop until the heading settled, V at the end over V while moving, and what
 happened after the stop: how often k changed sign (the reconfiguration dragging the object past
@@ -41,7 +42,8 @@ def main(argv=None) -> int:
     for variant, reading in itertools.product(rb.VARIANTS, ("sqrt", "det")):
         robot = rb.load(variant=variant)
         n = sim.n_steps_for(robot, human.duration(sc))
-        roll = sim.make_rollout(robot, n, engine="c", controller=ctl.make(robot, ctl.Design(manipulability=reading)))
+        as_printed = ctl.Design(manipulability=reading, turn_limit=float("inf"), torque_limit="plant")
+        roll = sim.make_rollout(robot, n, engine="c", controller=ctl.make(robot, as_printed))
 
         def run(p):
             tr = roll(p, sc)
