@@ -2,11 +2,11 @@
 
 One row per {V reading: sqrt, det} x {robot: modelled limits, ideal (no torque limit, no slip)} x
 {gains: Table IV, the working gains}, the controller as printed (eq. 34 unbounded, no torque limit
-but the plant's: controller.Design's turn_limit = inf, torque_limit = "plant"), on the paper's scenario, MuJoCo's C engine in float64
-(which agrees with MJX to ~1e-15 there): whether and when it fell, the RMS and peak human force,
-the time from the stop until the heading settled, V at the end over V while moving, and what
-happened after the stop: how often k changed sign (the reconfiguration dragging the object past
-v_a) and the largest wheel torque. Prints a Markdown table (docs/fidelity.md's) and writes it as CSV.
+but the plant's: controller.Design's turn_limit = inf, torque_limit = "plant"), on the paper's
+scenario, MuJoCo's C engine in float64 (which agrees with MJX to ~1e-15 there): whether and when
+it fell, the RMS and peak human force, the time from the stop until the heading settled, V at the
+end over V while moving, and what happened after the stop: how often k changed sign (the
+reconfiguration dragging the object past v_a) and the largest wheel torque. Prints a Markdown table (docs/fidelity.md's) and writes it as CSV.
 """
 from __future__ import annotations
 
