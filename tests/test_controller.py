@@ -178,7 +178,7 @@ def test_the_controller_saturates_at_the_rated_torques_where_the_plant_has_none(
     assert np.all(np.isinf(np.asarray(low))) and np.all(np.isinf(np.asarray(high)))
     tau = jnp.array([1e4, -1e4, 500.0, 0.0, 0.0, 0.0])
     clipped = np.asarray(controller_lib.saturate(tau, *controller_lib.torque_limits(ideal, rated)))
-    np.testing.assert_array_equal(clipped[2:], [60.0, 0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(clipped[2:], [robot.mj_model.actuator_ctrlrange[2, 1], 0.0, 0.0, 0.0])
     assert np.abs(clipped[:2]).max() == robot.mj_model.actuator_ctrlrange[0, 1]
     with pytest.raises(ValueError, match="unknown torque_limit 'none'"):
         controller_lib.check_design(controller_lib.Design(torque_limit="none"))

@@ -175,7 +175,7 @@ def plant_from_robot(robot: Robot) -> Plant:
     rated = np.where(given[:, None], written, [-np.inf, np.inf])
     rng = np.where(limited[:, None], written, [-np.inf, np.inf])
     for name, r in (("torque limit", rng), ("rated torque", rated)):
-        if not np.allclose(r[0], r[1], equal_nan=True) or r[0, 0] != -r[0, 1]:
+        if not np.allclose(r[0], r[1]) or r[0, 0] != -r[0, 1]:
             raise ValueError(f"the two wheels need the same symmetric {name}, got {r[:2].tolist()}")
     return Plant(geometry=robot.geometry, dt=robot.dt, ctrl_low=jnp.asarray(rng[:, 0]), ctrl_high=jnp.asarray(rng[:, 1]),
                  rated_low=jnp.asarray(rated[:, 0]), rated_high=jnp.asarray(rated[:, 1]))
