@@ -44,17 +44,23 @@ case "$1" in
     sweep10k 170 /tmp/sweep10k
     run 50 python3 -m sweeps summarize /tmp/sweep10k
     cp /tmp/sweep10k/_summary/pareto.png "$OUT/" 2>>"$log"; to_parquet /tmp/sweep10k "$OUT/sweep10k.parquet" ;;
-  hybrid)  # the hybrid against CMA-ES alone on the GPU default's task over its first HYBRID_HORIZON s:
-    # RUNS of method:seed in order, GENS_<method> generations each, HYBRID_ARGS added to the hybrid's runs
-    # (e.g. "--optimizer sgd"); run directories tarred into $OUT
-    mkdir -p /tmp/hybrid
+  hybrid)  # the hybrid against CMA-ES alone on the GPU default's task over its first HYBRID_HORIZON s, at the
+    # same wall-clock: RUNS of method:seed in order, each searching for TIME_LIMIT s (tune.time_limit; the
+    # budget never binds), HYBRID_ARGS added to the hybrid's runs (e.g. "--optimizer sgd"). The compilation
+    # cache is $XLA_CACHE (a run with a warm cache compiles nothing: a warm-up run, e.g. RUNS=hybrid:99
+    # TIME_LIMIT=1, fills it); run directories tarred into $OUT as each ends, the cache too with SAVE_CACHE=1
+    export TWMM_JAX_CACHE=${XLA_CACHE:-$PWD/.xla_cache}
+    mkdir -p /tmp/hybrid "$TWMM_JAX_CACHE"
     per_gen=$(python3 -c "from tune import config as C; print(C.GPU_POPSIZE * (1 + C.GPU_PARTNERS))" | tail -1)  # rollouts (mjx prints on import)
-    for r in ${RUNS:-hybrid:0 cmaes:0 cmaes:1 hybrid:1 hybrid:2 cmaes:2}; do
-      m=${r%%:*}; s=${r##*:}; g=$(eval echo \${GENS_$m:-4}); extra=""; [ "$m" = hybrid ] && extra=${HYBRID_ARGS:-}
+    for r in ${RUNS:-hybrid:0 cmaes:0 hybrid:1 cmaes:1 hybrid:2 cmaes:2}; do
+      m=${r%%:*}; s=${r##*:}; extra=""; [ "$m" = hybrid ] && extra=${HYBRID_ARGS:-}
       run "${RUN_LIMIT:-400}" python3 -m tune.optimize --out "/tmp/hybrid/${m}_s$s" --method "$m" --seed "$s" \
-        --horizon "${HYBRID_HORIZON:-10}" --budget $((g * per_gen)) --no-evaluate --figure-horizon 1 $extra
-      tar -czf "$OUT/hybrid_runs.tgz" -C /tmp/hybrid .
-    done ;;
+        --horizon "${HYBRID_HORIZON:-10}" --budget $((1000 * per_gen)) --time-limit "${TIME_LIMIT:-120}" \
+        --no-evaluate --no-progress --figure-horizon 1 $extra
+      tar -czf "$OUT/hybrid_runs.tgz" -C /tmp/hybrid --exclude '*_s99' .
+    done
+    ls -la "$TWMM_JAX_CACHE" >>"$log"; du -sh "$TWMM_JAX_CACHE" >>"$log"
+    [ "${SAVE_CACHE:-0}" = 1 ] && tar -czf "$OUT/xla_cache.tgz" -C "$TWMM_JAX_CACHE" . ;;
   tune)
     # straight under $OUT: its checkpoint and history (written every iteration) come back if cut off
     run "${TUNE_LIMIT:-580}" python3 -m tune.optimize --out "$OUT/tune_gpu" --no-evaluate --no-progress ;;

@@ -5,6 +5,7 @@ against the uninterrupted run."""
 import json
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -80,6 +81,21 @@ def test_black_box_baselines_spend_the_gradient_runs_rollout_budget(random_run, 
     assert h.rollouts.max() == (budget // (lam * 2)) * lam * 2 <= budget
     assert h["grad_norm"].isna().all() and h["method"].eq(method).all()
     assert RE.load_best(out)["method"] == method
+
+
+def test_a_time_limit_ends_the_search_and_finishes_the_run(random_run, tmp_path):
+    out = tmp_path / "timed"
+    r = _tune([*COMMON, "--method", "random", "--iterations", "50", "--time-limit", "1e-6", "--out", str(out),
+               "--no-evaluate"])
+    assert r.returncode == 0, r.stderr
+    h = _history(out)
+    assert set(h.iteration) == {0}  # the first iteration passes 1 us; the others are not run
+    assert re.search(r"the time limit \(1e-06 s\) ended the search after 1 of [2-9] iterations", r.stderr)
+    assert RE.load_best(out)["best"]["loss"] == pytest.approx(h[h.fell < 0.5].loss.min())
+    assert (out / "paper_vs_tuned.png").stat().st_size > 0
+    r = _tune(["--resume", str(out), "--no-evaluate", "--no-progress"])  # a finished run stays finished
+    assert r.returncode == 0, r.stderr
+    assert set(_history(out).iteration) == {0}
 
 
 def test_upright_change_compares_only_the_scenarios_neither_set_fell_in():

@@ -97,6 +97,8 @@ def test_file_then_flags_override(tmp_path):
     (["--method", "hybrid", "--window", "0"], "tune.window must be a positive number, got 0"),
     (["--method", "hybrid", "--refine-steps", "0"], "tune.refine_steps must be a positive integer, got 0"),
     (["--streams", "0"], "tune.streams must be a positive integer"),
+    (["--time-limit", "-5"], "tune.time_limit must be a non-negative number, got -5.0"),
+    (["--time-limit", "inf"], "tune.time_limit must be a non-negative number, got inf"),
     (["--method", "gradient", "--streams", "2"], "tune.streams = 2 splits the forward rollouts of cmaes and random"),
     (["--scenarios.mass_range", "0.5,inf"], "scenarios.mass_range must be two finite numbers 0 < low <= high kg"),
     (["--scenarios.mass_range", "0.5,nan"], "scenarios.mass_range must be two finite numbers"),

@@ -253,7 +253,12 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     dropped = sum(int(r["dropped"]) for r in state["history"])
     windows = sum(int(r.get("windows", 0)) for r in state["history"])  # the hybrid's windowed gradients
     stop_at = total if args.stop_after is None else min(total, args.stop_after)
-    while state["iteration"] < stop_at:
+    time_limit = float(t["time_limit"])
+
+    def out_of_time() -> bool:  # tune.time_limit: the search's seconds (elapsed_s), checked between iterations
+        return time_limit > 0 and state["elapsed"] >= time_limit
+
+    while state["iteration"] < stop_at and not out_of_time():
         t0 = time.perf_counter()
         search, z, loss, aux, gnorm, finite = opt.advance(state["search"])
         dt = time.perf_counter() - t0
@@ -291,7 +296,10 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
         updates = sum(1 for r in state["history"])
         print(f"{skipped} of {updates} updates skipped for a gradient no scenario gave finitely; "
               f"{dropped} scenario gradients left out of their set's mean as non-finite", file=sys.stderr)
-    if state["iteration"] < total:
+    if out_of_time() and state["iteration"] < total:
+        print(f"the time limit ({time_limit:g} s) ended the search after {state['iteration']} of {total} iterations "
+              f"({state['elapsed']:.1f} s)", file=sys.stderr)
+    elif state["iteration"] < total:
         print(f"stopped after {state['iteration']} of {total} iterations; continue with --resume {out}", file=sys.stderr)
         return 0
     summary = report.finish(out, cfg, problem, state["history"], robot, figure=args.no_evaluate)
