@@ -99,15 +99,16 @@ def test_guarded_is_the_evaluation_with_that_reference():
     tune.evaluate's) equals evaluation_of given the same reference: the same term and loss."""
     from test_cost import _trace
 
-    w = cost.LossWeights(guard=30.0)
+    w = cost.LossWeights(guard=30.0, relative_burden=2.0)
     traces = [_trace(n=120, seed=s) for s in range(3)]
     batched = jax.tree.map(lambda *a: jnp.stack(a), *traces)
-    ref = cost.Reference(balance=jnp.asarray([0.5, 1.0, 2.0]), v_ratio=jnp.asarray([0.9, 0.2, 0.7]))
+    ref = cost.Reference(balance=jnp.asarray([0.5, 1.0, 2.0]), v_ratio=jnp.asarray([0.9, 0.2, 0.7]),
+                         force=jnp.asarray([0.1, 3.0, 12.0]))
     plain = jax.vmap(lambda t: B.evaluation_of(t, 0.01, w))(batched)
     after = B.guarded(plain, ref, w)
     for j, tr in enumerate(traces):
         direct = B.evaluation_of(tr, 0.01, w, jax.tree.map(lambda a, j=j: a[j], ref))
         assert float(after.loss[j]) == pytest.approx(float(direct.loss), rel=1e-12)
-        for term in ("guard", "configuration"):
+        for term in ("guard", "configuration", "relative_burden"):
             assert float(after.terms[term][j]) == pytest.approx(float(direct.terms[term]), rel=1e-12)
-        assert float(direct.terms["guard"]) > 0
+        assert float(direct.terms["guard"]) > 0 and float(direct.terms["relative_burden"]) > 0

@@ -169,6 +169,24 @@ def test_configuration_hinge_starts_at_the_references_ratio_where_it_is_larger()
     assert float(cost.loss_terms(tr, w)["configuration"]) == pytest.approx(plain, rel=1e-12)
 
 
+def test_relative_burden_is_the_rms_force_over_the_references():
+    """The relative burden: RMS |F_hum| (horizontal, hand-computed) over the reference's force,
+    floored at relative_floor; 0 without a reference force; weighted into the loss."""
+    tr = _trace(seed=5)
+    f = np.asarray(tr.f_hum)[:, :2]
+    rms = np.sqrt(np.mean(np.sum(f * f, axis=1)))
+    w = cost.LossWeights(relative_burden=2.0, relative_floor=0.5)
+    for force, over in ((4.0, 4.0), (0.1, 0.5)):
+        ref = cost.Reference(balance=jnp.asarray(0.05), v_ratio=jnp.asarray(0.2), force=jnp.asarray(force))
+        terms = cost.loss_terms(tr, w, ref)
+        assert float(terms["relative_burden"]) == pytest.approx(rms / over, rel=1e-12)
+        plain = cost.loss_terms(tr, w._replace(relative_burden=0.0), ref)
+        assert float(cost.combine(terms, w) - cost.combine(plain, w._replace(relative_burden=0.0))) == pytest.approx(
+            2.0 * rms / over, rel=1e-12)
+    assert float(cost.loss_terms(tr, w, cost.Reference(jnp.asarray(0.05), jnp.asarray(0.2)))["relative_burden"]) == 0.0
+    assert float(cost.loss_terms(tr, w)["relative_burden"]) == 0.0
+
+
 def test_balance_guard_gradient_matches_finite_differences():
     tr = _trace(seed=3)
     w = cost.LossWeights(guard=30.0)

@@ -128,9 +128,11 @@ def _guarded(ev, base: int, cfg):
     from twmm_jax import batch as B
     from twmm_jax import cost
 
-    if not cfg["weights"]["guard"] > 0:
+    w = cfg["weights"]
+    if not (w["guard"] > 0 or w["relative_burden"] > 0):
         return ev
-    reference = cost.Reference(balance=ev.metrics.balance_rms[base][None, :], v_ratio=ev.metrics.v_ratio_loss[base][None, :])
+    reference = cost.Reference(balance=ev.metrics.balance_rms[base][None, :], v_ratio=ev.metrics.v_ratio_loss[base][None, :],
+                               force=ev.metrics.force_rms[base][None, :] if w["relative_burden"] > 0 else None)
     return jax.device_get(B.guarded(ev, reference, cost.LossWeights(**cfg["weights"])))
 
 

@@ -8,8 +8,9 @@ argument of both (`problem.gradient(z, problem.scenarios.scenarios,
 problem.reference)`), not a constant folded into the compiled program: one compilation serves every
 set of the same size. So is the loss's balance guard's reference, one per scenario: the balance
 deviation and configuration ratio the base gains reach on it (`reference`, a cost.Reference),
-computed once by `build` on the problem's engine when the guard is weighted (weights.guard > 0; else
-None: no guard, and the configuration term's hinge at its fixed target)."""
+computed once by `build` on the problem's engine when the guard or the relative burden is weighted
+(weights.guard > 0, weights.relative_burden > 0, which adds the base's RMS force; else None: no
+guard, no relative burden, and the configuration term's hinge at its fixed target)."""
 from __future__ import annotations
 
 from typing import Any, Callable, NamedTuple
@@ -31,7 +32,7 @@ from twmm_jax.control import params as P
 # recorded per candidate beside the loss (over the scenarios as batch.aggregate reduces them)
 METRICS = ("force_rms", "force_peak", "balance_rms", "pitch_rate_rms", "fall_margin", "lean_max", "v_ratio",
            "settle_time", "fell")
-TERMS = ("burden", "peak", "stability", "configuration", "fall", "guard")
+TERMS = ("burden", "peak", "stability", "configuration", "fall", "guard", "relative_burden")
 
 
 class Problem(NamedTuple):
@@ -119,10 +120,12 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
         return aggregate(each_batch(params_of(jnp.asarray(z)), scenarios, reference))
 
     reference = None
-    if weights.guard > 0 and with_reference:  # the base's own rollouts on the set, once: its balance on each scenario
-        # (the base itself, not the start: a term the base leaves off starts on, T.start_theta)
+    if (weights.guard > 0 or weights.relative_burden > 0) and with_reference:
+        # the base's own rollouts on the set, once: its balance and force on each scenario (the base
+        # itself, not the start: a term the base leaves off starts on, T.start_theta)
         ev = each_batch(jax.tree.map(lambda a: jnp.asarray(a)[None], base), jax.tree.map(jnp.asarray, scen.scenarios))
-        reference = cost.Reference(balance=np.asarray(ev.metrics.balance_rms)[0], v_ratio=np.asarray(ev.metrics.v_ratio_loss)[0])
+        reference = cost.Reference(balance=np.asarray(ev.metrics.balance_rms)[0], v_ratio=np.asarray(ev.metrics.v_ratio_loss)[0],
+                                   force=np.asarray(ev.metrics.force_rms)[0] if weights.relative_burden > 0 else None)
     return Problem(names, low, high, base, z0, scen, buckets, gradient, t["engine"], evaluate_batch, reference)
 
 

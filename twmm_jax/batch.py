@@ -84,9 +84,11 @@ def guarded(ev: Evaluation, reference: Any, weights: cost.LossWeights = cost.Los
     known only after the rollouts (tune.evaluate's: the base gains' on the same scenarios)."""
     guard = cost.balance_guard(jnp.asarray(ev.metrics.balance_rms), reference, weights)
     config = cost.configuration_hinge(jnp.asarray(ev.metrics.v_ratio_loss), reference, weights)
+    relative = cost.relative_burden(jnp.asarray(ev.metrics.force_rms), reference, weights)
     loss = (ev.loss + weights.guard * (guard - ev.terms["guard"])
-            + weights.configuration * (config - ev.terms["configuration"]))
-    return ev._replace(loss=loss, terms={**ev.terms, "guard": guard, "configuration": config})
+            + weights.configuration * (config - ev.terms["configuration"])
+            + weights.relative_burden * (relative - ev.terms["relative_burden"]))
+    return ev._replace(loss=loss, terms={**ev.terms, "guard": guard, "configuration": config, "relative_burden": relative})
 
 
 # Over a scenario set: the worst case for the extremes, the mean for everything else.

@@ -26,7 +26,7 @@ which a rate cannot be without drowning the burden.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -117,6 +117,12 @@ class LossWeights(NamedTuple):
     """Weights and scales of the scalar loss (each term is dimensionless: a value over its scale)."""
 
     burden: float = 1.0  # on force_rms / force_scale
+    # on force_rms over the reference's force_rms (the base gains' on the same scenario; the larger
+    # of it and relative_floor N): 1 at the base gains on every scenario, 0.5 at a 50 % cut, so each
+    # scenario's saving counts alike, a 2 N creep's as a 17 N walk's. 0: off (the library's default);
+    # without a reference the term is 0.
+    relative_burden: float = 0.0
+    relative_floor: float = 0.5  # N
     peak: float = 0.5  # on a smooth maximum of |F_hum| / peak_scale (the spikes RMS hides)
     stability: float = 1.0  # on RMS(q0 - q0_cmd) / balance_scale + RMS(q0') / rate_scale, while upright
     configuration: float = 1.0  # on a hinge past configuration_target of v_end / v_moving: reconfigure after the stop
@@ -147,6 +153,7 @@ class Reference(NamedTuple):
 
     balance: jax.Array  # RMS balance deviation, rad (Metrics.balance_rms): the guard's
     v_ratio: jax.Array  # the configuration ratio the loss sees (Metrics.v_ratio_loss)
+    force: Any = None  # RMS human force, N (Metrics.force_rms): the relative burden's; None: that term is 0
 
 
 def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: Reference | jax.Array | None = None
@@ -160,7 +167,8 @@ def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: Re
     docs/tuning.md, "The CPU default"). None: the guard term is 0, the hinge at configuration_target."""
     f = trace.f_hum[:, :2]
     f2 = jnp.sum(f * f, axis=1)
-    burden = _safe_sqrt(jnp.mean(f2)) / weights.force_scale
+    force_rms = _safe_sqrt(jnp.mean(f2))
+    burden = force_rms / weights.force_scale
     peak = _smooth_max(_safe_sqrt(f2), 1.0 / weights.peak_softness) / weights.peak_scale
     dev = trace.q0 - trace.q0_cmd
     upright = _upright(trace)  # as metrics: a fallen rollout's frozen rows are the fall term's
@@ -171,7 +179,18 @@ def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: Re
     excess = jax.nn.softplus((jnp.abs(trace.q0) - weights.fall_margin) / weights.fall_softness)
     fall = jnp.mean(excess) + trace.fallen[-1].astype(trace.q0.dtype)  # the flag: a constant penalty
     return {"burden": burden, "peak": peak, "stability": stability, "configuration": configuration, "fall": fall,
-            "guard": balance_guard(balance, reference, weights)}
+            "guard": balance_guard(balance, reference, weights),
+            "relative_burden": relative_burden(force_rms, reference, weights)}
+
+
+def relative_burden(force_rms: jax.Array, reference: Reference | jax.Array | None, weights: LossWeights = LossWeights()
+                    ) -> jax.Array:
+    """The relative burden term: force_rms over the reference's, floored at relative_floor N; 0
+    without a reference force."""
+    if not isinstance(reference, Reference) or reference.force is None:
+        return jnp.zeros_like(force_rms)
+    ref = jnp.maximum(jnp.asarray(reference.force, force_rms.dtype), weights.relative_floor)
+    return force_rms / ref
 
 
 def configuration_hinge(ratio: jax.Array, reference: Reference | jax.Array | None,
@@ -245,4 +264,4 @@ def _smooth_max(x: jax.Array, sharpness: jax.Array) -> jax.Array:
 
 
 __all__ = ["LossWeights", "Metrics", "Reference", "SETTLED_RATE", "V_POWER", "balance_guard", "combine",
-           "configuration_hinge", "loss", "loss_terms", "metrics", "settle_time", "stop_time"]
+           "configuration_hinge", "loss", "loss_terms", "metrics", "relative_burden", "settle_time", "stop_time"]
