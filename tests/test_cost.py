@@ -187,6 +187,19 @@ def test_relative_burden_is_the_rms_force_over_the_references():
     assert float(cost.loss_terms(tr, w)["relative_burden"]) == 0.0
 
 
+def test_relative_burden_gradient_matches_finite_differences():
+    tr = _trace(seed=6)
+    w = cost.LossWeights(relative_burden=2.0)
+    ref = cost.Reference(balance=jnp.asarray(0.05), v_ratio=jnp.asarray(0.2), force=jnp.asarray(3.0))
+    f = lambda fh: cost.loss(tr._replace(f_hum=fh), w, ref)  # noqa: E731
+    g = jax.grad(f)(tr.f_hum)
+    direction = jnp.asarray(np.random.default_rng(7).normal(size=tr.f_hum.shape))
+    h = 1e-6
+    fd = (f(tr.f_hum + h * direction) - f(tr.f_hum - h * direction)) / (2 * h)
+    assert float(jnp.sum(g * direction)) == pytest.approx(float(fd), rel=1e-5)
+    assert abs(float(fd)) > 0
+
+
 def test_balance_guard_gradient_matches_finite_differences():
     tr = _trace(seed=3)
     w = cost.LossWeights(guard=30.0)
