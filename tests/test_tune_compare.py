@@ -10,12 +10,12 @@ from tune import config as C
 
 
 def test_every_method_gets_the_cpu_defaults_budget():
-    cfg = C.resolve(C.defaults(gpu=False))  # 17 parameters, 1,944 rollouts, 9 scenarios
+    cfg = C.resolve(C.defaults(gpu=False))  # 17 parameters, 2,808 rollouts, 9 scenarios
     plan = CMP.plan(cfg, 9)
-    assert plan["gradient"] == {"starts": 12, "iterations": 18}  # CMA-ES's 4 + 3 ln 17 = 12 a generation
-    assert plan["cmaes"] == plan["random"] == {"budget": 1944, "popsize": 12}
+    assert plan["gradient"] == {"starts": 24, "iterations": 13}  # twice CMA-ES's 4 + 3 ln 17 = 12 a generation
+    assert plan["cmaes"] == plan["random"] == {"budget": 2808, "popsize": 24}
     spent = {m: (p.get("budget") or p["starts"] * p["iterations"] * 9) for m, p in plan.items()}
-    assert set(spent.values()) == {1944}
+    assert set(spent.values()) == {2808}
 
 
 def test_a_budget_between_iterations_is_rounded_down_for_all_and_too_small_is_an_error():
@@ -23,7 +23,7 @@ def test_a_budget_between_iterations_is_rounded_down_for_all_and_too_small_is_an
     plan = CMP.plan(cfg, 3)  # 18 rollouts an iteration: 4 iterations, 72 rollouts
     assert plan["gradient"] == {"starts": 6, "iterations": 4} and plan["cmaes"]["budget"] == 72
     small = C.resolve(C.merge(C.defaults(gpu=False), {"tune": {"budget": 10}}))
-    with pytest.raises(ValueError, match="buys no iteration of 12 candidates x 3 scenarios"):
+    with pytest.raises(ValueError, match="buys no iteration of 24 candidates x 3 scenarios"):
         CMP.plan(small, 3)
 
 

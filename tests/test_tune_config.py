@@ -38,10 +38,14 @@ def test_defaults_resolve_for_cpu_and_gpu():
     assert "q0_weight" not in P.TUNABLE
     # both searches price the balance deviation harder than the loss's own scale (docs/tuning.md,
     # "The CPU default"; docs/gpu.md); a flag still sets it on either
-    # and guard it against the base gains' (cost.LossWeights.guard, off in the library)
-    assert C.defaults(False)["weights"] == C.defaults(True)["weights"] == {**cost.LossWeights()._asdict(),
-                                                                           "balance_scale": 0.02, "guard": 30.0}
-    assert cost.LossWeights().guard == 0.0
+    # and guard it against the base gains' (cost.LossWeights.guard, off in the library); the CPU's
+    # weighs each scenario's force saving alike (cost.relative_burden, off in the library)
+    searched = {**cost.LossWeights()._asdict(), "balance_scale": 0.02, "guard": 30.0}
+    assert C.defaults(True)["weights"] == searched
+    assert C.defaults(False)["weights"] == {**searched, "burden": 0.0, "relative_burden": 2.0}
+    assert cost.LossWeights().guard == 0.0 and cost.LossWeights().relative_burden == 0.0
+    assert cpu["popsize"] == 24 and M.iterations_for("cmaes", C.resolve(C.defaults(False))["tune"],
+                                                     len(C.DEFAULT_PARAMS), 9) == 13
     args = O.parser().parse_args(["--weights.balance_scale", "0.1", "--weights.guard", "0"])
     assert O.configuration(args, gpu=True)["weights"]["balance_scale"] == 0.1
     assert O.configuration(args, gpu=True)["weights"]["guard"] == 0.0
@@ -156,8 +160,8 @@ def test_resume_without_a_run_is_an_error(tmp_path, capsys):
 def test_popsize_sets_the_black_box_population_and_the_budget_its_iterations():
     from tune import methods as M
 
-    t = C.resolve(C.defaults(False))["tune"]
-    assert t["popsize"] == 0 and M.population_size("cmaes", t, 9) == 4 + int(3 * np.log(9))  # CMA-ES's default
+    t = {**C.resolve(C.defaults(False))["tune"], "popsize": 0}
+    assert M.population_size("cmaes", t, 9) == 4 + int(3 * np.log(9))  # popsize 0: CMA-ES's default
     t = {**t, "popsize": 24, "budget": 720}
     assert M.population_size("cmaes", t, 9) == M.population_size("random", t, 16) == 24
     assert M.iterations_for("cmaes", t, 9, 3) == 10  # 720 rollouts / (24 candidates x 3 scenarios)

@@ -95,18 +95,26 @@ TUNE_DEFAULTS: dict[str, Any] = {
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
 PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
-# The CPU's size: CMA-ES on MuJoCo's C engine, 18 generations of 12 candidates, on the paper's walk
-# with a 10 s hold after the stop (scenarios.named's 'paper-hold10s'), two brisk turning carries with
-# heavy objects and stiff partners, and six randomised partners, each carrying its own drawn
-# trajectory (scenarios.random_trajectory: creeps to 0.45 m/s carries, half of them turning); judged
-# by tune.evaluate on the paper's whole scenario (its 45 s hold), the held-out set, the partner range
-# and its turning carries. Why (docs/tuning.md, "The CPU default"):
-# - every training scenario about 15 s long: the paper's whole 50 s, stepped by its 12 candidates
+# The CPU's size: CMA-ES on MuJoCo's C engine, 13 generations of 24 candidates (twice CMA-ES's own
+# population), on the paper's walk with a 10 s hold after the stop (scenarios.named's
+# 'paper-hold10s'), two brisk turning carries with heavy objects and stiff partners, and six
+# randomised partners, each carrying its own drawn trajectory (scenarios.random_trajectory: creeps
+# to 0.45 m/s carries, half of them turning), each scenario's force saving weighed alike (the
+# relative burden in place of the absolute one); judged by tune.evaluate on the paper's whole
+# scenario (its 45 s hold), the held-out set, the partner range and its turning carries. Why
+# (docs/tuning.md, "The CPU default" and "Seeds"):
+# - every training scenario about 15 s long: the paper's whole 50 s, stepped by its candidates
 #   alone for 35 s after the others stopped, cost half of a generation. With its hold cut to 10 s
-#   (still long enough to price the reconfiguration after the stop) a generation costs about half,
-#   and the 15 minutes hold 18 generations instead of 8. The result is still a draw of the search:
-#   seeds 0 to 3 saved 50, 84, 21 and 96 % on the paper's whole scenario and +27, -46, -1 and -73 %
-#   held out, against 70, 72, 21 and 79 % and -11, -8, -1 and -5 % at 8 generations on it.
+#   (still long enough to price the reconfiguration after the stop) a generation costs about half.
+# - 24 candidates, not 12: at 12 (18 generations) two seeds of four stalled at their fourth
+#   generation, most candidates falling somewhere (seeds 0 to 3 saved 50, 84, 21 and 96 % on the
+#   paper's whole scenario, +27 to -73 % held out); a generation of 216 rollouts costs less per
+#   robot than one of 108, so the 15 minutes hold 2,808 rollouts instead of 1,944.
+# - the relative burden (cost.relative_burden, weight 2: about the absolute term's weight at the
+#   working gains on this set): with the absolute one the loud scenarios (the turning carries, 17 to
+#   23 N RMS) decided the search and two seeds of four fell, in a turn and in a partner carry; with
+#   it none of four falls anywhere and the worst seed in every group does better than the worst of
+#   either other default (docs/tune_cpu_rel24).
 # - the drawn partners, not the paper's walk for all: tuned on the walk, gains fell in the partner
 #   range's fast 2.5 kg carry and a held-out 0.5 m/s one, which no walk asks for.
 # - the two turning carries (off the grid tune.evaluate judges): heavy objects, stiff partners and
@@ -118,7 +126,8 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 # the searches bought force with balance (twice the working gains' deviation at 0.05 rad; a limit
 # cycle in k through the hold at 0.02 rad without the guard).
 SEARCH_WEIGHTS = {"balance_scale": 0.02, "guard": 30.0}
-CPU_PARTNERS, CPU_GENERATIONS = 6, 18
+CPU_WEIGHTS = {**SEARCH_WEIGHTS, "burden": 0.0, "relative_burden": 2.0}
+CPU_PARTNERS, CPU_GENERATIONS = 6, 13
 
 
 def cmaes_popsize(d: int) -> int:
@@ -126,11 +135,11 @@ def cmaes_popsize(d: int) -> int:
     return 4 + int(3 * math.log(d))
 
 
-CPU_POPSIZE = cmaes_popsize(len(DEFAULT_PARAMS))  # 12 for the 17 default parameters (tune.popsize 0)
+CPU_POPSIZE = 2 * cmaes_popsize(len(DEFAULT_PARAMS))  # 24 for the 17 default parameters
 CPU_NAMES = ["paper-hold10s", "turning:2.2kg-x1.8-0.30-turn2s", "turning:1.8kg-x2.0-0.35"]
-CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64",
+CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "popsize": CPU_POPSIZE,
                      "budget": CPU_GENERATIONS * CPU_POPSIZE * (len(CPU_NAMES) + CPU_PARTNERS), "start_spread": 0.5},
-            "weights": SEARCH_WEIGHTS,
+            "weights": CPU_WEIGHTS,
             "scenarios": {"names": CPU_NAMES, "n_random": CPU_PARTNERS, "trajectories": "random", **PARTNERS},
             "evaluate": {"n_random": 2}}
 # A GPU takes the full size: CMA-ES on MJX over the paper's whole scenario and 15 partners, 256
