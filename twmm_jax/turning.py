@@ -14,7 +14,7 @@ Each carry: at rest 1 s, speed up over 1 s to `speed` along W X, 1.5 s on, turn 
 `mass` kg. The grid is the partner range the tuner states: 0.5 to 2 kg at 0.3 m/s and 2.5 kg at
 0.2 m/s, partners of half, once and twice Tsuji's impedance, a 1.5 s turn (and a 3 s one for 2 kg),
 each with the working paper gains, Table IV's and the CPU default's tuned gains
-(`docs/tune_cpu_seeds/seed0/best_params.json`, or `--tuned FILE`), in MuJoCo's C engine, float64.
+(`docs/tune_cpu_rel24/seed0/best_params.json`, or `--tuned FILE`), in MuJoCo's C engine, float64.
 The carries are scenarios.TURNING_GRID (scenarios.turning_carry); tune.evaluate judges every run
 on them too (its `turning` group).
 
@@ -41,7 +41,7 @@ import pathlib
 import sys
 import time
 
-TUNED = pathlib.Path(__file__).resolve().parent.parent / "docs" / "tune_cpu_seeds" / "seed0" / "best_params.json"
+TUNED = pathlib.Path(__file__).resolve().parent.parent / "docs" / "tune_cpu_rel24" / "seed0" / "best_params.json"
 
 
 def gain_sets(tuned_path: pathlib.Path, overrides: dict | None = None) -> dict:
