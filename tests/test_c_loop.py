@@ -131,9 +131,10 @@ def test_a_set_of_two_lengths_runs_in_two_batches_each_over_its_own_horizon(robo
 
     rows = (SHORT_STEPS // sim.DECIMATION, 150 // sim.DECIMATION)
     base = [alone(P.as_arrays(P.PAPER), j, rows[j]).metrics for j in range(2)]
-    refs = [cost.Reference(balance=m.balance_rms, v_ratio=m.v_ratio_loss) for m in base]
+    refs = [cost.Reference(balance=m.balance_rms, v_ratio=m.v_ratio_loss, force=m.force_rms) for m in base]
     np.testing.assert_allclose(problem.reference.balance, [float(r.balance) for r in refs], rtol=1e-8)
     np.testing.assert_allclose(problem.reference.v_ratio, [float(r.v_ratio) for r in refs], rtol=1e-8)
+    np.testing.assert_allclose(problem.reference.force, [float(r.force) for r in refs], rtol=1e-8)  # the CPU default's relative burden
     got = jax.device_get(problem.evaluate_batch(z, sset.scenarios, problem.reference))
     for i, params in enumerate(cands):
         each = [alone(params, j, rows[j], refs[j]) for j in range(2)]

@@ -24,9 +24,10 @@ from twmm_jax import scenarios as S
 from twmm_jax.control import params as P
 
 ITERATIONS, STARTS = 4, 2
-# every tunable parameter (the default set and the rest), as the suite's gradient fixture tunes them
+# every tunable parameter (the default set and the rest), as the suite's gradient fixture tunes them;
+# CMA-ES's own population (popsize 0), whose generations the gradient run's small budget buys
 COMMON = ["--horizon", "0.3", "--figure-horizon", "0.3", "--starts", str(STARTS), "--precision", "float64",
-          "--budget", "0", "--scenarios.names", "paper", "--scenarios.n_random", "1", "--evaluate.n_random", "1",
+          "--budget", "0", "--popsize", "0", "--scenarios.names", "paper", "--scenarios.n_random", "1", "--evaluate.n_random", "1",
           "--no-progress",
           "--params", ",".join(P.TUNABLE)]
 TUNE = [sys.executable, "-m", "tune.optimize"]
