@@ -112,9 +112,9 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 #   robot than one of 108, so the 15 minutes hold 2,808 rollouts instead of 1,944.
 # - the relative burden (cost.relative_burden, weight 2: about the absolute term's weight at the
 #   working gains on this set): with the absolute one the loud scenarios (the turning carries, 17 to
-#   23 N RMS) decided the search and two seeds of four fell, in a turn and in a partner carry; with
-#   it none of four falls anywhere and the worst seed in every group does better than the worst of
-#   either other default (docs/tune_cpu_rel24).
+#   23 N RMS) decided the search and at 24 candidates two seeds of four fell, in a turn and in a
+#   partner carry; with it none of four falls anywhere, and in every group the worst seed does
+#   better than the 12-candidate default's worst (docs/tune_cpu_rel24).
 # - the drawn partners, not the paper's walk for all: tuned on the walk, gains fell in the partner
 #   range's fast 2.5 kg carry and a held-out 0.5 m/s one, which no walk asks for.
 # - the two turning carries (off the grid tune.evaluate judges): heavy objects, stiff partners and
