@@ -122,18 +122,18 @@ def _guarded(ev, base: int, cfg):
     """Evaluations (candidates x scenarios) with the loss's reference taken from candidate `base` on
     each scenario (its balance for the guard, its configuration ratio for the configuration
     term's hinge), as the training loss's (the base gains'), so that the loss column is the loss
-    the run minimised; a run without the guard had no reference: ev unchanged."""
+    the run minimised (its force too, for the relative burden); a run with neither the guard nor the
+    relative burden had no reference: ev unchanged."""
     import jax
 
     from twmm_jax import batch as B
     from twmm_jax import cost
 
-    w = cfg["weights"]
-    if not (w["guard"] > 0 or w["relative_burden"] > 0):
+    weights = cost.LossWeights(**cfg["weights"])
+    if not cost.uses_reference(weights):
         return ev
-    reference = cost.Reference(balance=ev.metrics.balance_rms[base][None, :], v_ratio=ev.metrics.v_ratio_loss[base][None, :],
-                               force=ev.metrics.force_rms[base][None, :] if w["relative_burden"] > 0 else None)
-    return jax.device_get(B.guarded(ev, reference, cost.LossWeights(**cfg["weights"])))
+    reference = cost.reference_of(jax.tree.map(lambda a: a[base][None, :], ev.metrics), weights)
+    return jax.device_get(B.guarded(ev, reference, weights))
 
 
 # MJX on a CPU runs at about 1 % of the C engine's speed: there, by default, the engine check covers

@@ -120,12 +120,11 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
         return aggregate(each_batch(params_of(jnp.asarray(z)), scenarios, reference))
 
     reference = None
-    if (weights.guard > 0 or weights.relative_burden > 0) and with_reference:
+    if cost.uses_reference(weights) and with_reference:
         # the base's own rollouts on the set, once: its balance and force on each scenario (the base
         # itself, not the start: a term the base leaves off starts on, T.start_theta)
         ev = each_batch(jax.tree.map(lambda a: jnp.asarray(a)[None], base), jax.tree.map(jnp.asarray, scen.scenarios))
-        reference = cost.Reference(balance=np.asarray(ev.metrics.balance_rms)[0], v_ratio=np.asarray(ev.metrics.v_ratio_loss)[0],
-                                   force=np.asarray(ev.metrics.force_rms)[0] if weights.relative_burden > 0 else None)
+        reference = cost.reference_of(jax.tree.map(lambda a: np.asarray(a)[0], ev.metrics), weights)
     return Problem(names, low, high, base, z0, scen, buckets, gradient, t["engine"], evaluate_batch, reference)
 
 

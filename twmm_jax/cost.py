@@ -156,6 +156,18 @@ class Reference(NamedTuple):
     force: Any = None  # RMS human force, N (Metrics.force_rms): the relative burden's; None: that term is 0
 
 
+def uses_reference(weights: LossWeights) -> bool:
+    """Whether the loss holds a rollout to a Reference: the guard or the relative burden is weighted."""
+    return weights.guard > 0 or weights.relative_burden > 0
+
+
+def reference_of(metrics: Metrics, weights: LossWeights = LossWeights()) -> Reference:
+    """The Reference that the base gains' metrics on each scenario give (the force only where the
+    relative burden is weighted)."""
+    return Reference(balance=metrics.balance_rms, v_ratio=metrics.v_ratio_loss,
+                     force=metrics.force_rms if weights.relative_burden > 0 else None)
+
+
 def loss_terms(trace: Trace, weights: LossWeights = LossWeights(), reference: Reference | jax.Array | None = None
                ) -> dict[str, jax.Array]:
     """The loss's terms, each smooth in the trace (no hard max where a gradient must pass).
@@ -264,4 +276,5 @@ def _smooth_max(x: jax.Array, sharpness: jax.Array) -> jax.Array:
 
 
 __all__ = ["LossWeights", "Metrics", "Reference", "SETTLED_RATE", "V_POWER", "balance_guard", "combine",
-           "configuration_hinge", "loss", "loss_terms", "metrics", "relative_burden", "settle_time", "stop_time"]
+           "configuration_hinge", "loss", "loss_terms", "metrics", "reference_of", "relative_burden", "settle_time",
+           "stop_time", "uses_reference"]
