@@ -15,6 +15,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from mujoco import mjx
 
 from twmm_jax import engine as E
 from twmm_jax import human
@@ -161,7 +162,10 @@ def closed_loop(robot: rb.Robot, eng: E.Engine, *, controller: ctl.Controller | 
         diverged = c.diverged | (~c.fallen & ~finite)
         # divergence guard: once fallen, the state is frozen (fixed shapes, finite values)
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(fallen, b, a), new, old)  # noqa: E731
-        phys_next = keep(phys_next, c.phys)
+        # an mjx.Data merges through its own `where`: MJX's Warp data holds the contacts of every
+        # world in one pool, which a leaf-by-leaf select would take as batched (for MJX's JAX data,
+        # the same select as keep's)
+        phys_next = phys_next.where(fallen, c.phys) if isinstance(phys_next, mjx.Data) else keep(phys_next, c.phys)
         cstate = keep(cstate, c.ctrl_state)
         s_next, tr_next = keep((s_next, tr_next), (s, tr))
         obj_vel = jnp.where(fallen, c.obj_vel, tr_next.ee_vel)
