@@ -44,6 +44,8 @@ def test_defaults_resolve_for_cpu_and_gpu():
     assert C.defaults(True)["weights"] == searched
     assert C.defaults(False)["weights"] == {**searched, "burden": 0.0, "relative_burden": 2.0}
     assert cost.LossWeights().guard == 0.0 and cost.LossWeights().relative_burden == 0.0
+    # the CPU's short search learns a diagonal covariance (docs/tuning.md, "Seeds"); the GPU's a full one
+    assert cpu["covariance"] == "diagonal" and gpu["covariance"] == "full" == C.TUNE_DEFAULTS["covariance"]
     assert cpu["popsize"] == 24 and M.iterations_for("cmaes", C.resolve(C.defaults(False))["tune"],
                                                      len(C.DEFAULT_PARAMS), 9) == 13
     args = O.parser().parse_args(["--weights.balance_scale", "0.1", "--weights.guard", "0"])
@@ -60,9 +62,11 @@ def test_a_saved_configuration_keeps_the_behaviour_it_was_written_with():
 
     written = C.resolve(C.defaults(False))
     del written["weights"]["guard"], written["weights"]["guard_softness"], written["tune"]["streams"]
+    del written["tune"]["covariance"]
     written["weights"]["balance_scale"] = 0.05
     cfg = C.saved(tomllib.loads(tomli_w.dumps(written)))
     assert cfg["weights"]["guard"] == 0.0 and cfg["weights"]["balance_scale"] == 0.05 and cfg["tune"]["streams"] == 1
+    assert cfg["tune"]["covariance"] == "full"  # CMA-ES's full covariance, as before the key existed
     assert cfg["tune"]["method"] == "cmaes" and cfg["scenarios"] == written["scenarios"]
     assert C.saved(tomllib.loads(tomli_w.dumps(C.resolve(C.defaults(False))))) == C.resolve(C.defaults(False))
 
@@ -96,6 +100,7 @@ def test_file_then_flags_override(tmp_path):
     (["--controller.manipulability", "root"], "unknown manipulability reading 'root'"),
     (["--truncate-every", "-1"], "tune.truncate_every must be a non-negative integer"),
     (["--popsize", "-2"], "tune.popsize must be a non-negative integer"),
+    (["--covariance", "sep"], "unknown covariance 'sep'; known: full, diagonal"),
     (["--method", "cmaes", "--popsize", "1"], "tune.popsize must be at least 2 for cmaes"),
     (["--method", "hybrid", "--popsize", "1"], "tune.popsize must be at least 2 for hybrid"),
     (["--method", "hybrid", "--window", "0"], "tune.window must be a positive number, got 0"),
@@ -155,6 +160,24 @@ def test_transform_round_trip_and_bounds():
 def test_resume_without_a_run_is_an_error(tmp_path, capsys):
     assert O.main(["--resume", str(tmp_path)]) == 2
     assert "not a tuning run to resume" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("covariance", ["full", "diagonal"])
+def test_covariance_lets_cma_es_learn_a_correlation_or_not(covariance):
+    """tune.covariance reaches pycma: on a valley along z0 = -z1, 30 generations of the full
+    covariance sample z0 and z1 strongly anticorrelated; the diagonal one cannot correlate them."""
+    import types
+
+    from tune import methods as M
+
+    t = {**C.resolve(C.defaults(False))["tune"], "covariance": covariance, "popsize": 8, "start_spread": 0.5}
+    es = M.CMAES(types.SimpleNamespace(z0=np.zeros(4)), t).init(np.random.default_rng(0))["es"]
+    for _ in range(30):
+        z = np.asarray(es.ask())
+        es.tell(list(z), [float((a + b) ** 2 + 0.01 * (a - b) ** 2 + c ** 2 + d ** 2) for a, b, c, d in z])
+    sample = np.asarray(es.ask(number=4000))
+    r = np.corrcoef(sample[:, 0], sample[:, 1])[0, 1]
+    assert (r < -0.9) if covariance == "full" else (abs(r) < 0.1)
 
 
 def test_popsize_sets_the_black_box_population_and_the_budget_its_iterations():

@@ -19,6 +19,7 @@ compilation (every mistake a one-line ValueError naming the key or value).
     checkpoint_every = 1
     budget = 0                   # cmaes / random: rollouts; 0: the gradient run's (iterations x starts x scenarios)
     popsize = 0                  # cmaes / random: candidates per iteration; 0: CMA-ES's default 4 + 3 ln d
+    covariance = "full"          # cmaes / hybrid: full | diagonal (sep-CMA-ES: faster to learn in a short search)
     engine = "auto"              # forward rollouts (cmaes, random, evaluation): mjx | c | auto (c on a CPU)
     gradient_mode = "reverse"    # reverse | forward (the gradient always runs on MJX)
     truncate_every = 0           # stop gradients through the state every N trace rows (0: never)
@@ -65,6 +66,7 @@ from twmm_jax.control import params as P
 METHODS = ("gradient", "cmaes", "random", "hybrid")
 OPTIMIZERS = ("adam", "adamw", "adabelief", "lion", "rmsprop", "sgd", "nadam", "lamb")
 SCHEDULES = ("constant", "cosine")
+COVARIANCES = ("full", "diagonal")  # CMA-ES's covariance matrix: pycma's full one, or only its diagonal (CMA_diagonal)
 DEFAULT_PARAMS = P.DEFAULT_TUNED  # every tunable gain (params.py says why)
 
 
@@ -90,12 +92,12 @@ TUNE_DEFAULTS: dict[str, Any] = {
     "start_spread": 0.3, "seed": 0, "horizon": 0.0, "figure_horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0, "popsize": 0,
     "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
     "deterministic": False, "streams": 1, "window": 1.0, "refine_steps": 1,
-    "time_limit": 0.0,
+    "time_limit": 0.0, "covariance": "full",
 }
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
 PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
-# The CPU's size: CMA-ES on MuJoCo's C engine, 13 generations of 24 candidates (twice CMA-ES's own
+# The CPU's size: CMA-ES (diagonal) on MuJoCo's C engine, 13 generations of 24 candidates (twice CMA-ES's own
 # population), on the paper's walk with a 10 s hold after the stop (scenarios.named's
 # 'paper-hold10s'), two brisk turning carries with heavy objects and stiff partners, and six
 # randomised partners, each carrying its own drawn trajectory (scenarios.random_trajectory: creeps
@@ -115,6 +117,11 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 #   23 N RMS) decided the search and at 24 candidates two seeds of four fell, in a turn and in a
 #   partner carry; with it none of four falls anywhere, and in every group the worst seed does
 #   better than the 12-candidate default's worst (docs/tune_cpu_rel24).
+# - CMA-ES with a diagonal covariance (sep-CMA-ES, pycma's CMA_diagonal): its covariance learns
+#   about (d + 1.5) / 3 = 6 times faster, and 13 generations barely move a full one in 17
+#   dimensions. Over seeds 0 to 3 the worst seed saves 77 % (full: 67 %) on the paper's scenario,
+#   38 % (24 %) held out, 43 % (30 %) through the turning carries and every seed reconfigures (full:
+#   three), at a worse partner range (worst +8 %, full -12 %) (docs/tune_cpu_sep).
 # - the drawn partners, not the paper's walk for all: tuned on the walk, gains fell in the partner
 #   range's fast 2.5 kg carry and a held-out 0.5 m/s one, which no walk asks for.
 # - the two turning carries (off the grid tune.evaluate judges): heavy objects, stiff partners and
@@ -138,7 +145,8 @@ def cmaes_popsize(d: int) -> int:
 CPU_POPSIZE = 2 * cmaes_popsize(len(DEFAULT_PARAMS))  # 24 for the 17 default parameters
 CPU_NAMES = ["paper-hold10s", "turning:2.2kg-x1.8-0.30-turn2s", "turning:1.8kg-x2.0-0.35"]
 CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "popsize": CPU_POPSIZE,
-                     "budget": CPU_GENERATIONS * CPU_POPSIZE * (len(CPU_NAMES) + CPU_PARTNERS), "start_spread": 0.5},
+                     "budget": CPU_GENERATIONS * CPU_POPSIZE * (len(CPU_NAMES) + CPU_PARTNERS), "start_spread": 0.5,
+                     "covariance": "diagonal"},
             "weights": CPU_WEIGHTS,
             "scenarios": {"names": CPU_NAMES, "n_random": CPU_PARTNERS, "trajectories": "random", **PARTNERS},
             "evaluate": {"n_random": 2}}
@@ -207,6 +215,8 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
         raise ValueError(f"unknown optimizer {t['optimizer']!r}; known: {', '.join(OPTIMIZERS)}")
     if t["schedule"] not in SCHEDULES:
         raise ValueError(f"unknown schedule {t['schedule']!r}; known: {', '.join(SCHEDULES)}")
+    if t["covariance"] not in COVARIANCES:
+        raise ValueError(f"unknown covariance {t['covariance']!r}; known: {', '.join(COVARIANCES)}")
     if t["base"] not in P.BASES:
         raise ValueError(f"unknown base {t['base']!r}; known: {', '.join(P.BASES)}")
     if t["engine"] not in ("auto",) + E.ENGINES:

@@ -143,7 +143,8 @@ class CMAES(_BlackBox):
         import cma
 
         es = cma.CMAEvolutionStrategy(self.problem.z0.tolist(), self.t["start_spread"] or 0.3,
-                                      {"popsize": self.lam, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9})
+                                      {"popsize": self.lam, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9,
+                                       "CMA_diagonal": self.t["covariance"] == "diagonal"})
         return {"es": es}
 
     def advance(self, state: dict[str, Any]):
