@@ -117,9 +117,9 @@ PARTNERS = {"impedance_sigma": 0.45, "mass_range": [0.5, 2.5]}
 #   23 N RMS) decided the search and at 24 candidates two seeds of four fell, in a turn and in a
 #   partner carry; with it none of four falls anywhere, and in every group the worst seed does
 #   better than the 12-candidate default's worst (docs/tune_cpu_rel24).
-# - CMA-ES with a diagonal covariance (sep-CMA-ES, pycma's CMA_diagonal): its covariance learns
-#   about (d + 1.5) / 3 = 6 times faster, and 13 generations barely move a full one in 17
-#   dimensions. Over seeds 0 to 3 the worst seed saves 77 % (full: 67 %) on the paper's scenario,
+# - CMA-ES with a diagonal covariance (sep-CMA-ES, pycma's CMA_diagonal): pycma learns it at 0.039
+#   (rank one) and 0.146 (rank mu) a generation for 17 parameters and 24 candidates, a full one at
+#   0.006 and 0.029, which 13 generations barely move. Over seeds 0 to 3 the worst seed saves 77 % (full: 67 %) on the paper's scenario,
 #   38 % (24 %) held out, 43 % (30 %) through the turning carries and every seed reconfigures (full:
 #   three), at a worse partner range (worst +8 %, full -12 %) (docs/tune_cpu_sep).
 # - the drawn partners, not the paper's walk for all: tuned on the walk, gains fell in the partner
