@@ -137,3 +137,22 @@ def test_methods_clock_reads_histories_and_times_each_runs_final_best(tmp_path, 
     assert "hybrid_s0" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="not a run directory"):
         methods_clock.main([str(tmp_path / "missing")])
+
+
+@pytest.mark.slow
+def test_warp_forward_runs_the_jax_rows_and_answers_for_warp(tmp_path):
+    """benchmarks.warp_forward at a tiny size, in its own process (it sets float32 for the whole
+    process): the JAX implementation's closed loop runs; the Warp row either runs within 1e-3 rad
+    of it (warp-lang installed) or records why it could not."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "w.json"
+    subprocess.run([sys.executable, "-m", "benchmarks.warp_forward", "--batches", "2", "--steps", "10",
+                    "--rows", "closed_loop", "--out", str(out)], check=True, capture_output=True)
+    jax_row, warp_row = json.loads(out.read_text())
+    assert (jax_row["impl"], warp_row["impl"]) == ("jax", "warp") and jax_row["finite"] and jax_row["steps"] == 10
+    if "error" in warp_row:
+        assert "warp" in warp_row["error"].lower()
+    else:
+        assert warp_row["finite"] and warp_row["max_abs_q0_vs_jax_rad"] < 1e-3
