@@ -10,7 +10,8 @@ controller, the human and the physics) on each, around the working gains varied 
 (after a first, compiling call; float32, Warp's precision), robot-steps/s and, for the closed loop, how far the Warp engine's
 body pitch is from the JAX engine's over the rollout (the same parameters, float32 both). A row that fails records its
 error instead, so one call says as much as it can; rows are written to FILE as they come.
-The Warp engine is forward only (no gradient through mujoco_warp's kernels).
+The Warp engine (`engine.mjx_engine(robot, "warp")`) is forward only (no gradient through
+mujoco_warp's kernels).
 """
 from __future__ import annotations
 
@@ -20,34 +21,6 @@ import pathlib
 import sys
 import time
 import traceback
-
-
-def warp_engine(robot):
-    """The closed loop's engine (twmm_jax.engine.Engine) on MJX's Warp implementation: the same
-    model, the hand's mass set per scenario, the hand's wrench applied, forward only."""
-    import jax.numpy as jnp
-    from mujoco import mjx
-
-    from twmm_jax import engine as E
-    from twmm_jax import human
-
-    model = mjx.put_model(robot.mj_model, impl="warp")
-    hand = robot.idx.hand_body
-
-    def rest(qpos, qvel=None):
-        d = mjx.make_data(robot.mj_model, impl="warp")
-        qvel = jnp.zeros(robot.mj_model.nv, d.qvel.dtype) if qvel is None else qvel
-        return mjx.forward(model, d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype)))
-
-    def model_for(sc):
-        return model.replace(body_mass=model.body_mass.at[hand].set(human.hand_mass(sc)))
-
-    def step(m, d, ctrl, wrench, active=True):
-        del active
-        xfrc = jnp.zeros_like(d.xfrc_applied).at[hand].set(wrench)
-        return mjx.step(m, d.replace(ctrl=ctrl, xfrc_applied=xfrc))
-
-    return E.Engine("warp", rest, model_for, step, False)
 
 
 def _timed(fn, *args):
@@ -82,6 +55,7 @@ def main(argv=None) -> int:
 
     from benchmarks.throughput import varied_params
     from twmm_jax import devices as D
+    from twmm_jax import engine as E
     from twmm_jax import human, sim
     from twmm_jax import robot as rb
 
@@ -89,8 +63,8 @@ def main(argv=None) -> int:
     sc = human.scenario("paper")
     device = D.describe([jax.devices()[0]])
     out, rows = pathlib.Path(args.out), []
-    engines = {"jax": None, "warp": None}
-    ends = {}
+    engines = {}  # impl -> the closed loop's engine (engine.mjx_engine), made once
+    pitches = {}  # (impl, batch) -> the closed loop's body pitch, (batch, rows)
 
     def record(row):
         rows.append({"device": device, **row})
@@ -122,19 +96,18 @@ def main(argv=None) -> int:
                             "where": traceback.format_exc()[-3000:]})
             if "closed_loop" in args.rows:
                 try:
-                    if impl == "warp" and engines["warp"] is None:
-                        engines["warp"] = warp_engine(robot)
-                    eng = "mjx" if impl == "jax" else engines["warp"]
-                    rollout = sim.make_rollout(robot, args.steps, engine=eng)
+                    if impl not in engines:
+                        engines[impl] = E.mjx_engine(robot, impl)
+                    rollout = sim.make_rollout(robot, args.steps, engine=engines[impl])
                     run = jax.jit(jax.vmap(lambda p: rollout(p, sc).q0))
                     first, run_s, q0 = _timed(run, varied_params(b))
                     q0 = np.asarray(q0)
-                    ends[(impl, b)] = q0
+                    pitches[(impl, b)] = q0
                     row = {"row": "closed_loop", "impl": impl, "batch": b, "steps": args.steps, "first_call_s": round(first, 1),
                            "ms_per_step": 1e3 * run_s / args.steps, "robot_steps_per_s": b * args.steps / run_s,
                            "finite": bool(np.isfinite(q0).all())}
-                    if impl == "warp" and ("jax", b) in ends:
-                        row["max_abs_q0_vs_jax_rad"] = float(np.max(np.abs(ends[("warp", b)] - ends[("jax", b)])))
+                    if impl == "warp" and ("jax", b) in pitches:
+                        row["max_abs_q0_vs_jax_rad"] = float(np.max(np.abs(q0 - pitches[("jax", b)])))
                     record(row)
                 except Exception as e:  # noqa: BLE001
                     record({"row": "closed_loop", "impl": impl, "batch": b, "error": f"{type(e).__name__}: {e}"[:2000],

@@ -122,3 +122,8 @@ def test_the_batch_stepper_equals_one_mj_step_per_item(robot):
         m.body_mass[hand] = old_mass
     assert not np.allclose(state[0], state[1])  # the items moved apart
     np.testing.assert_array_equal(state[2], start[2])  # the inactive item is left as it was
+
+
+def test_mjx_engine_names_an_unknown_implementation(robot):
+    with pytest.raises(ValueError, match="unknown MJX implementation 'cuda'; known: jax, warp"):
+        E.mjx_engine(robot, "cuda")

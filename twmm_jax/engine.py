@@ -72,7 +72,7 @@ def make(robot: rb.Robot, name: str = "mjx", *, threads: int | None = None) -> E
     """The engine called `name` ('mjx' or 'c') for a loaded robot; threads: the C engine's threads
     (default: every CPU, default_threads())."""
     if name == "mjx":
-        return _mjx_engine(robot)
+        return mjx_engine(robot)
     if name == "c":
         return _c_engine(robot, threads)
     raise ValueError(f"unknown engine {name!r}; known: {', '.join(ENGINES)}")
@@ -94,8 +94,22 @@ def default_name() -> str:
 # --- MJX ----------------------------------------------------------------------------------------
 
 
-def _mjx_engine(robot: rb.Robot) -> Engine:
-    model = robot.mjx_model
+def mjx_engine(robot: rb.Robot, impl: str = "jax") -> Engine:
+    """MJX's engine ('mjx'; make(robot, "mjx")) on one of MJX's implementations: "jax"
+    (differentiable) or "warp" (MuJoCo Warp's kernels, forward only; needs warp-lang and an NVIDIA
+    GPU, or Warp's CPU kernels: benchmarks/warp_forward.py)."""
+    if impl == "jax":
+        model = robot.mjx_model
+        rest = lambda qpos, qvel=None: rb.mjx_data(robot, qpos, qvel)  # noqa: E731
+    elif impl == "warp":
+        model = mjx.put_model(robot.mj_model, impl="warp")
+
+        def rest(qpos, qvel=None):
+            d = mjx.make_data(robot.mj_model, impl="warp")  # Warp's data is made from the MjModel
+            qvel = jnp.zeros(robot.mj_model.nv, d.qvel.dtype) if qvel is None else qvel
+            return mjx.forward(model, d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype)))
+    else:
+        raise ValueError(f"unknown MJX implementation {impl!r}; known: jax, warp")
     hand = robot.idx.hand_body
 
     def model_for(sc: human.Scenario) -> mjx.Model:
@@ -106,7 +120,7 @@ def _mjx_engine(robot: rb.Robot) -> Engine:
         xfrc = jnp.zeros_like(d.xfrc_applied).at[hand].set(wrench)
         return mjx.step(m, d.replace(ctrl=ctrl, xfrc_applied=xfrc))
 
-    return Engine("mjx", lambda qpos, qvel=None: rb.mjx_data(robot, qpos, qvel), model_for, step, True)
+    return Engine("mjx" if impl == "jax" else "mjx-warp", rest, model_for, step, impl == "jax")
 
 
 # --- MuJoCo C -----------------------------------------------------------------------------------
@@ -287,4 +301,5 @@ def _c_engine(robot: rb.Robot, threads: int | None) -> Engine:
     return Engine("c", rest, human.hand_mass, step, False)
 
 
-__all__ = ["CState", "ENGINES", "Engine", "c_pack", "c_stepper", "c_unpack", "default_name", "default_threads", "make"]
+__all__ = ["CState", "ENGINES", "Engine", "c_pack", "c_stepper", "c_unpack", "default_name", "default_threads", "make",
+           "mjx_engine"]
