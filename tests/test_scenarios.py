@@ -70,8 +70,38 @@ def test_a_random_trajectory_set_draws_a_trajectory_per_partner():
     assert S.held_out().trajectories == "named"
 
 
+def test_stratified_partners_hold_one_draw_in_each_stratum_of_every_range():
+    n = 6
+    spec = S.SetSpec(names=("paper",), n_random=n, seed=3, trajectories="random", sampling="stratified",
+                     impedance_sigma=0.45, mass_range=(0.5, 2.5))
+    st = S.build(spec, G)
+    parts = [human.Scenario(*[a[i] for a in st.scenarios]) for i in range(1, n + 1)]
+
+    def strata(values, lo, hi):  # the stratum of each value in n equal parts of [lo, hi]
+        return sorted(np.floor((np.asarray(values) - lo) / (hi - lo) * n).astype(int).tolist())
+
+    every = list(range(n))
+    assert strata([_speeds(p).max() for p in parts], *S.SPEED_RANGE) == every
+    assert strata([float(p.object_weight) / G for p in parts], *spec.mass_range) == every
+    # the impedance factors are log-normal: their normal quantiles, one per stratum, axis by axis
+    from scipy.special import ndtr
+    for field, tsuji in (("human_m", human.TSUJI_M), ("human_d", human.TSUJI_D), ("human_k", human.TSUJI_K)):
+        for axis in range(2):
+            z = [np.log(float(np.asarray(getattr(p, field))[axis]) / tsuji[axis]) / spec.impedance_sigma for p in parts]
+            assert strata(ndtr(np.asarray(z)), 0.0, 1.0) == every
+    for p in parts:  # at rest first, then stopped and held
+        assert np.all(_speeds(p)[:2] == 0) and np.all(_speeds(p)[-2:] == 0)
+    again = S.build(spec, G)
+    np.testing.assert_array_equal(np.asarray(again.scenarios.human_k), np.asarray(st.scenarios.human_k))
+    # the named trajectories in turn: the draws' humans and objects only
+    named = S.build(spec._replace(trajectories="named"), G)
+    np.testing.assert_array_equal(np.asarray(named.scenarios.v_knots[1]), np.asarray(named.scenarios.v_knots[0]))
+    assert strata(np.asarray(named.scenarios.object_weight[1:]) / G, *spec.mass_range) == every
+
+
 @pytest.mark.parametrize("spec, match", [
     (S.SetSpec(trajectories="spline"), "scenarios.trajectories must be one of named, random, got 'spline'"),
+    (S.SetSpec(sampling="sobol"), "scenarios.sampling must be one of iid, stratified, got 'sobol'"),
     (S.SetSpec(names=("moon",)), "unknown scenario 'moon'"),
     (S.SetSpec(names=("turning:2kg-x1.0",)), r"unknown scenario 'turning:2kg-x1.0'.*turning:<mass>kg-x<factor>-<speed>"),
     (S.SetSpec(names=("turning:0kg-x1.0-0.30",)), "unknown scenario 'turning:0kg-x1.0-0.30'"),

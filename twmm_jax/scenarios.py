@@ -8,6 +8,13 @@ to the partner rather than fitted to one human. Draws (each independent, from on
 - the human's hold on the object's direction (human.HUMAN_YAW_K, _D): the same log-normal factor;
 - the object's mass: uniform on `mass_range` kg (the paper carries 1 kg), weight m g.
 
+With `sampling = "stratified"` the randomised scenarios are a Latin hypercube of these same
+draws: each of a partner's 15 draws (speed, heading, turn and its angle, the two cruises, the
+mass, M, D, K per axis and the yaw hold's two factors) takes one of n equal-probability strata
+per draw, every stratum once over the n partners, so that n = 6 partners already span each range
+to its ends (the slowest creep and the lightest object among them, not only where six
+independent draws happen to fall). The marginals are unchanged.
+
 The randomised scenarios reuse the named trajectories in turn (`trajectories = "named"`), or each
 draws its own carry (`"random"`, random_trajectory: a speed from a creep to a brisk carry, a
 heading, half of them a turn of up to 90 degrees on the way, then a hold). Scenarios of different
@@ -49,9 +56,11 @@ class SetSpec(NamedTuple):
     impedance_sigma: float = 0.3
     mass_range: tuple[float, float] = (0.5, 1.5)  # kg
     trajectories: str = "named"  # of the randomised ones: "named" (in turn) or "random" (random_trajectory)
+    sampling: str = "iid"  # of the randomised ones: "iid" (independent draws) or "stratified" (a Latin hypercube)
 
 
 TRAJECTORIES = ("named", "random")
+SAMPLINGS = ("iid", "stratified")
 # random_trajectory's ranges: the partner range's creep to its carry (scenarios.partner_range)
 SPEED_RANGE = (0.08, 0.45)  # m/s
 HEADING_RANGE = (-0.3, 0.3)  # rad, of the first leg
@@ -84,6 +93,8 @@ def check_spec(spec: SetSpec) -> SetSpec:
         raise ValueError(f"scenarios.mass_range must be two finite numbers 0 < low <= high kg, got {list(spec.mass_range)}")
     if spec.trajectories not in TRAJECTORIES:
         raise ValueError(f"scenarios.trajectories must be one of {', '.join(TRAJECTORIES)}, got {spec.trajectories!r}")
+    if spec.sampling not in SAMPLINGS:
+        raise ValueError(f"scenarios.sampling must be one of {', '.join(SAMPLINGS)}, got {spec.sampling!r}")
     return spec
 
 
@@ -95,26 +106,64 @@ def random_trajectory(rng: np.random.Generator) -> human.Scenario:
     speed = rng.uniform(*SPEED_RANGE)
     heading = rng.uniform(*HEADING_RANGE)
     turn = rng.uniform(*TURN_RANGE) if rng.uniform() < 0.5 else 0.0
+    cruise = rng.uniform(*CRUISE_RANGE)
+    return _trajectory(speed, heading, turn, cruise, rng.uniform(*CRUISE_RANGE) if turn else 0.0)
+
+
+def _trajectory(speed: float, heading: float, turn: float, cruise: float, cruise2: float) -> human.Scenario:
+    """random_trajectory's carry from its draws (turn 0: no turn and no second cruise)."""
     leg = lambda h: speed * np.array([np.cos(h), np.sin(h)])  # noqa: E731
-    pieces = [(1.0, (0.0, 0.0)), (1.0, leg(heading)), (rng.uniform(*CRUISE_RANGE), leg(heading))]
+    pieces = [(1.0, (0.0, 0.0)), (1.0, leg(heading)), (cruise, leg(heading))]
     if turn:
-        pieces += [(1.0, leg(heading + turn)), (rng.uniform(*CRUISE_RANGE), leg(heading + turn))]
+        pieces += [(1.0, leg(heading + turn)), (cruise2, leg(heading + turn))]
     pieces += [(1.0, (0.0, 0.0)), (RANDOM_HOLD, (0.0, 0.0))]
     return human.make_scenario(*human.segments(*pieces))
 
 
 def randomised(base: human.Scenario, rng: np.random.Generator, spec: SetSpec, gravity: float) -> human.Scenario:
     """`base`'s trajectory with a human and an object drawn as the module docstring says."""
-    def draw(value):
-        return np.asarray(value, float) * np.exp(spec.impedance_sigma * rng.normal(size=2))
+    def draw():
+        return np.exp(spec.impedance_sigma * rng.normal(size=2))
 
     mass = rng.uniform(*spec.mass_range)
-    yaw = np.exp(spec.impedance_sigma * rng.normal(size=2))
+    yaw = draw()
+    m, d, k = draw(), draw(), draw()
+    return _partner(base, mass, m, d, k, yaw, gravity)
+
+
+def _partner(base: human.Scenario, mass: float, m, d, k, yaw, gravity: float) -> human.Scenario:
+    """`base`'s trajectory carried by Tsuji's human with M, D, K per axis (and the yaw hold's
+    stiffness and damping) scaled by the given factors, holding an object of `mass` kg."""
     return human.make_scenario(
-        np.asarray(base.t_knots), np.asarray(base.v_knots), human_m=draw(human.TSUJI_M), human_d=draw(human.TSUJI_D),
-        human_k=draw(human.TSUJI_K), object_weight=mass * gravity, yaw_k=human.HUMAN_YAW_K * yaw[0],
-        yaw_d=human.HUMAN_YAW_D * yaw[1],
+        np.asarray(base.t_knots), np.asarray(base.v_knots), human_m=np.asarray(human.TSUJI_M, float) * m,
+        human_d=np.asarray(human.TSUJI_D, float) * d, human_k=np.asarray(human.TSUJI_K, float) * k,
+        object_weight=mass * gravity, yaw_k=human.HUMAN_YAW_K * yaw[0], yaw_d=human.HUMAN_YAW_D * yaw[1],
     )
+
+
+N_DRAWS = 15  # a partner's draws: 6 for its random_trajectory, 9 for randomised (module docstring)
+
+
+def latin_hypercube(rng: np.random.Generator, n: int, dims: int) -> np.ndarray:
+    """(n, dims) uniforms on (0, 1): in each column every one of n equal strata holds one value."""
+    strata = np.stack([rng.permutation(n) for _ in range(dims)], axis=1)
+    return (strata + rng.uniform(size=(n, dims))) / n
+
+
+def stratified(base: human.Scenario | None, u: np.ndarray, spec: SetSpec, gravity: float) -> human.Scenario:
+    """A partner from its row u of N_DRAWS uniforms (latin_hypercube), drawn as random_trajectory
+    (base None) and randomised draw it: the same ranges and distributions, by inverse transforms."""
+    from scipy.special import ndtri
+
+    def between(x, lo_hi):
+        return lo_hi[0] + x * (lo_hi[1] - lo_hi[0])
+
+    if base is None:
+        turn = between(u[3], TURN_RANGE) if u[2] < 0.5 else 0.0
+        base = _trajectory(between(u[0], SPEED_RANGE), between(u[1], HEADING_RANGE), turn, between(u[4], CRUISE_RANGE),
+                           between(u[5], CRUISE_RANGE) if turn else 0.0)
+    factor = np.exp(spec.impedance_sigma * ndtri(u[7:]))  # M, D, K per axis, then the yaw hold's two
+    return _partner(base, between(u[6], spec.mass_range), factor[0:2], factor[2:4], factor[4:6], factor[6:8], gravity)
 
 
 def pad_knots(sc: human.Scenario, n_knots: int) -> human.Scenario:
@@ -165,10 +214,14 @@ def build(spec: SetSpec, gravity: float) -> ScenarioSet:
     rng = np.random.default_rng(spec.seed)
     items = [named(n, gravity) for n in spec.names]
     labels = list(spec.names)
+    cube = latin_hypercube(rng, spec.n_random, N_DRAWS) if spec.sampling == "stratified" else None
     for i in range(spec.n_random):
         name = spec.names[i % len(spec.names)] if spec.trajectories == "named" else "random"
-        base = named(name, gravity) if name != "random" else random_trajectory(rng)
-        items.append(randomised(base, rng, spec, gravity))
+        if cube is not None:
+            items.append(stratified(named(name, gravity) if name != "random" else None, cube[i], spec, gravity))
+        else:
+            base = named(name, gravity) if name != "random" else random_trajectory(rng)
+            items.append(randomised(base, rng, spec, gravity))
         labels.append(f"{name}~{i}")
     return stack(items, labels)
 
@@ -263,6 +316,6 @@ def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
                    impedance_sigma=0.4, mass_range=(0.5, 1.5))
 
 
-__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "length_buckets", "partner_range", "pad_knots",
+__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "latin_hypercube", "length_buckets", "partner_range", "pad_knots",
            "named", "parse_turning", "random_trajectory", "randomised", "stack", "TURNING_GRID", "TURNING_PREFIX",
            "turning_carries", "turning_carry", "turning_label"]
