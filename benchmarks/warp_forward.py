@@ -63,7 +63,8 @@ def main(argv=None) -> int:
     sc = human.scenario("paper")
     device = D.describe([jax.devices()[0]])
     out, rows = pathlib.Path(args.out), []
-    engines = {}  # impl -> the closed loop's engine (engine.mjx_engine), made once
+    engines = {}  # (impl, batch for warp) -> the closed loop's engine (engine.mjx_engine), made once
+    naconmax = {b: E.warp_naconmax(robot, b) for b in batches}  # Warp's contact pool for every world of a batch
     pitches = {}  # (impl, batch) -> the closed loop's body pitch, (batch, rows)
 
     def record(row):
@@ -76,7 +77,8 @@ def main(argv=None) -> int:
             if "physics" in args.rows:
                 try:
                     m = mjx.put_model(robot.mj_model, impl=impl)
-                    d0 = mjx.make_data(robot.mj_model if impl == "warp" else m, impl=impl)
+                    pool = {"naconmax": naconmax[b]} if impl == "warp" else {}
+                    d0 = mjx.make_data(robot.mj_model if impl == "warp" else m, impl=impl, **pool)
                     d0 = jax.jit(mjx.forward)(m, d0.replace(qpos=jnp.asarray(robot.mj_model.qpos0, d0.qpos.dtype)))
 
                     @jax.jit
@@ -90,22 +92,23 @@ def main(argv=None) -> int:
                     q = jnp.tile(jnp.asarray(robot.mj_model.qpos0, d0.qpos.dtype), (b, 1))
                     first, run_s, _ = _timed(physics, q)
                     record({"row": "physics", "impl": impl, "batch": b, "steps": args.steps, "first_call_s": round(first, 1),
-                            "ms_per_step": 1e3 * run_s / args.steps, "robot_steps_per_s": b * args.steps / run_s})
+                            "ms_per_step": 1e3 * run_s / args.steps, "robot_steps_per_s": b * args.steps / run_s, **pool})
                 except Exception as e:  # noqa: BLE001 -- a row that fails says why, and the others still run
                     record({"row": "physics", "impl": impl, "batch": b, "error": f"{type(e).__name__}: {e}"[:2000],
                             "where": traceback.format_exc()[-3000:]})
             if "closed_loop" in args.rows:
                 try:
-                    if impl not in engines:
-                        engines[impl] = E.mjx_engine(robot, impl)
-                    rollout = sim.make_rollout(robot, args.steps, engine=engines[impl])
+                    key = (impl, b if impl == "warp" else None)
+                    if key not in engines:
+                        engines[key] = E.mjx_engine(robot, impl, **({"naconmax": naconmax[b]} if impl == "warp" else {}))
+                    rollout = sim.make_rollout(robot, args.steps, engine=engines[key])
                     run = jax.jit(jax.vmap(lambda p: rollout(p, sc).q0))
                     first, run_s, q0 = _timed(run, varied_params(b))
                     q0 = np.asarray(q0)
                     pitches[(impl, b)] = q0
                     row = {"row": "closed_loop", "impl": impl, "batch": b, "steps": args.steps, "first_call_s": round(first, 1),
                            "ms_per_step": 1e3 * run_s / args.steps, "robot_steps_per_s": b * args.steps / run_s,
-                           "finite": bool(np.isfinite(q0).all())}
+                           "finite": bool(np.isfinite(q0).all()), **({"naconmax": naconmax[b]} if impl == "warp" else {})}
                     if impl == "warp" and ("jax", b) in pitches:
                         row["max_abs_q0_vs_jax_rad"] = float(np.max(np.abs(q0 - pitches[("jax", b)])))
                     record(row)

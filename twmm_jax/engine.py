@@ -68,6 +68,21 @@ class CState(NamedTuple):
     subtree_com: jax.Array  # (nbody, 3)
 
 
+def state_of(d: mjx.Data) -> CState:
+    """What a closed-loop step reads of an mjx.Data, as a CState: the state the next mjx.step
+    starts from (time, qpos, qvel, the solver's warm start) and what robot.sense and robot.truth
+    read; a few hundred numbers where the Data holds thousands (twmm_jax.windows keeps one at the
+    start of every window of every rollout)."""
+    return CState(**{f: getattr(d, f) for f in CState._fields})
+
+
+def data_at(template: mjx.Data, s: CState) -> mjx.Data:
+    """An mjx.Data at the state s (state_of's): template (any Data of the model, such as the rest)
+    with s's fields. The next mjx.step computes every other field anew from them, so the closed
+    loop goes on from it as from the Data s was taken of (tests/test_windows.py)."""
+    return template.replace(**s._asdict())
+
+
 def make(robot: rb.Robot, name: str = "mjx", *, threads: int | None = None) -> Engine:
     """The engine called `name` ('mjx' or 'c') for a loaded robot; threads: the C engine's threads
     (default: every CPU, default_threads())."""
@@ -94,10 +109,14 @@ def default_name() -> str:
 # --- MJX ----------------------------------------------------------------------------------------
 
 
-def mjx_engine(robot: rb.Robot, impl: str = "jax") -> Engine:
+def mjx_engine(robot: rb.Robot, impl: str = "jax", *, naconmax: int | None = None) -> Engine:
     """MJX's engine ('mjx'; make(robot, "mjx")) on one of MJX's implementations: "jax"
     (differentiable) or "warp" (MuJoCo Warp's kernels, forward only; needs warp-lang and an NVIDIA
-    GPU, or Warp's CPU kernels: benchmarks/warp_forward.py)."""
+    GPU, or Warp's CPU kernels: benchmarks/warp_forward.py).
+
+    naconmax (warp): the contacts Warp allocates for every world of a batch together, which must
+    hold them all: warp_naconmax(robot, batch). MJX's default (48) holds 24 robots' wheel contacts;
+    past it Warp drops contacts ("broadphase overflow") and the robots fall through the floor."""
     if impl == "jax":
         model = robot.mjx_model
         rest = lambda qpos, qvel=None: rb.mjx_data(robot, qpos, qvel)  # noqa: E731
@@ -105,7 +124,7 @@ def mjx_engine(robot: rb.Robot, impl: str = "jax") -> Engine:
         model = mjx.put_model(robot.mj_model, impl="warp")
 
         def rest(qpos, qvel=None):
-            d = mjx.make_data(robot.mj_model, impl="warp")  # Warp's data is made from the MjModel
+            d = mjx.make_data(robot.mj_model, impl="warp", naconmax=naconmax)  # Warp's data is made from the MjModel
             qvel = jnp.zeros(robot.mj_model.nv, d.qvel.dtype) if qvel is None else qvel
             return mjx.forward(model, d.replace(qpos=jnp.asarray(qpos, d.qpos.dtype), qvel=jnp.asarray(qvel, d.qvel.dtype)))
     else:
@@ -121,6 +140,15 @@ def mjx_engine(robot: rb.Robot, impl: str = "jax") -> Engine:
         return mjx.step(m, d.replace(ctrl=ctrl, xfrc_applied=xfrc))
 
     return Engine("mjx" if impl == "jax" else "mjx-warp", rest, model_for, step, impl == "jax")
+
+
+def warp_naconmax(robot: rb.Robot, batch: int) -> int:
+    """A contact pool for `batch` robots on MJX's Warp implementation (mjx_engine's naconmax):
+    twice the contacts the robot makes at rest (its two wheels on the floor) for each."""
+    d = mujoco.MjData(robot.mj_model)
+    d.qpos[:] = np.asarray(rb.rest_qpos(robot))
+    mujoco.mj_forward(robot.mj_model, d)
+    return 2 * max(int(d.ncon), 1) * batch
 
 
 # --- MuJoCo C -----------------------------------------------------------------------------------
@@ -301,5 +329,5 @@ def _c_engine(robot: rb.Robot, threads: int | None) -> Engine:
     return Engine("c", rest, human.hand_mass, step, False)
 
 
-__all__ = ["CState", "ENGINES", "Engine", "c_pack", "c_stepper", "c_unpack", "default_name", "default_threads", "make",
-           "mjx_engine"]
+__all__ = ["CState", "ENGINES", "Engine", "c_pack", "c_stepper", "c_unpack", "data_at", "default_name", "default_threads", "make",
+           "mjx_engine", "state_of", "warp_naconmax"]
