@@ -1,14 +1,16 @@
 """tune/methods.py's hybrid at the short task's size: each generation's best candidate takes the
 configured optimiser's step along the windowed gradient and is a candidate of the next
-generation; with one window as long as the task that gradient is the tuner's own. Slow: the
+generation; on MJX its windows start where the generation's own rollouts were, as from a forward
+of its own; with one window as long as the task that gradient is the tuner's own. Slow: the
 windowed gradient's MJX compilation takes about 6 minutes on the 2-core CPU."""
 import pickle
 
 import numpy as np
 import pytest
 
-from tests.conftest import GRAD_BATCH, SHORT_STEPS, tuner_config
+from tests.conftest import GRAD_BATCH, SHORT_STEPS, tuner_config, tuner_set
 from tune import methods as M
+from tune import problem as PR
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +44,32 @@ def test_one_window_as_long_as_the_task_is_the_tuners_gradient(tuner_problem, tu
     cfg = tuner_config(method="hybrid", popsize=4, window=SHORT_STEPS / 1000, refine_steps=1)
     whole = M.windowed_gradient(tuner_problem, cfg)
     z = np.asarray(tuner_problem.z0) + 0.05 * np.random.default_rng(0).normal(size=tuner_problem.z0.size)
-    loss, grad, finite, windows, dropped = whole(z)
+    loss, grad, finite, windows, dropped = whole.at(z)
     assert finite and windows == tuner_problem.scenarios.size and dropped == 0
     z_new, _, want_loss, *_ = tuner_step(np.repeat(z[None], GRAD_BATCH, axis=0))
     np.testing.assert_allclose(grad, z - np.asarray(z_new)[0], rtol=1e-7, atol=1e-10)  # SGD at rate 1: the gradient
     assert loss == pytest.approx(float(np.asarray(want_loss)[0]), rel=1e-9)
+
+
+@pytest.fixture(scope="module")
+def mjx_hybrid(robot):
+    """hybrid's configuration on the same problem with the generations on MJX (tune.engine mjx)."""
+    cfg = tuner_config(method="hybrid", popsize=4, window=0.1, refine_steps=1, engine="mjx")
+    return M.Hybrid(PR.build(cfg, robot, scenarios=tuner_set()), cfg["tune"], cfg=cfg)
+
+
+@pytest.mark.slow
+def test_on_mjx_the_best_candidates_windows_start_where_the_generations_rollouts_were(mjx_hybrid, hybrid, tuner_problem):
+    assert mjx_hybrid.shares_forward and not hybrid.shares_forward  # the C engine's generation: own forward
+    new, z, loss, aux, gnorm, finite = mjx_hybrid.advance(mjx_hybrid.init(np.random.default_rng(3)))
+    # the generation's record is the C engine's forward of the same candidates (float64: ~1e-12 apart)
+    want_loss, want_aux = hybrid.fwd(z, tuner_problem.scenarios.scenarios, tuner_problem.reference)
+    np.testing.assert_allclose(loss, want_loss, rtol=1e-9)
+    np.testing.assert_allclose(aux["force_rms"], want_aux["force_rms"], rtol=1e-9)
+    best = int(np.argmin(loss))
+    own = mjx_hybrid.refine(z[best])  # windows started by a forward of its own
+    shared = mjx_hybrid.refine(z[best], mjx_hybrid.windowed.take(mjx_hybrid.starts, best))
+    assert own.finite and shared.finite and shared.windows == own.windows == aux["windows"][best]
+    np.testing.assert_allclose(shared.grad, own.grad, rtol=1e-9, atol=1e-12)
+    assert float(np.linalg.norm(shared.grad)) == pytest.approx(gnorm[best], rel=1e-12)  # the step advance took
+    assert np.abs(np.asarray(new["es"].ask()) - shared.z).max(axis=1).min() < 1e-12

@@ -40,13 +40,18 @@ def test_bad_window_lengths_are_refused(robot):
 
 def test_each_window_starts_where_the_whole_tasks_rollout_is(robot, tuner_problem, c_rollout):
     """The forward's start of window k is the state after k windows of the C engine's rollout of the
-    whole task (the same closed loop; MJX and C agree to ~1e-12 in float64)."""
+    whole task (the same closed loop; MJX and C agree to ~1e-12 in float64), kept as the state a
+    step reads (engine.state_of); `evaluate` reduces the same rollout's rows to what
+    batch.evaluation_of makes of the C engine's trace."""
     from tune import problem as PR
+    from twmm_jax import batch as B
+    from twmm_jax import engine as E
 
     win = W.make(robot, SHORT_STEPS, SHORT_WINDOW, tuner_problem.names,
                  transform=lambda z: PR.to_theta(tuner_problem, z))
     z0 = jnp.asarray(tuner_problem.z0)
-    starts = jax.jit(win.forward)(z0, tuner_problem.base, tuner_problem.scenarios.scenarios)
+    starts, ev = jax.jit(win.evaluate)(z0, tuner_problem.base, tuner_problem.scenarios.scenarios)
+    assert isinstance(starts.phys, E.CState)
     params = G.with_values(tuner_problem.base, tuner_problem.names, PR.to_theta(tuner_problem, z0))
     rows = SHORT_WINDOW // 10
     for s in range(2):
@@ -55,6 +60,9 @@ def test_each_window_starts_where_the_whole_tasks_rollout_is(robot, tuner_proble
         assert got.shape[0] == win.n_windows == 4
         np.testing.assert_allclose(got[1:], np.asarray(trace.qpos)[rows - 1:-1:rows], atol=1e-9)
         assert not np.asarray(starts.fallen[s]).any()
+        want = B.evaluation_of(trace, robot.dt * 10)
+        np.testing.assert_allclose(float(ev.loss[s]), float(want.loss), rtol=1e-9)
+        np.testing.assert_allclose(float(ev.metrics.force_rms[s]), float(want.metrics.force_rms), rtol=1e-9)
 
 
 @pytest.fixture(scope="module")

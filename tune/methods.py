@@ -5,7 +5,7 @@ steps on each generation's best candidate. Each advances one iteration at a time
 that pickles, so a run can stop and resume anywhere between iterations."""
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -166,11 +166,22 @@ class WindowedStep(NamedTuple):
     dropped: int  # of them left out (fallen, before a fall, or not finite)
 
 
-def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None):
-    """z -> (loss, grad, finite, windows, dropped): the windowed gradient (twmm_jax.windows) of the
-    problem's loss over its training set in windows of tune.window s, on MJX, each length bucket's
-    scenarios in one jitted program from the states its own forward reached; the gradient the mean
-    over the scenarios with a kept window (as grad.combine takes it over buckets)."""
+class WindowedGradient(NamedTuple):
+    """The hybrid's windowed gradient of a problem's training loss (windowed_gradient)."""
+
+    at: Callable  # (z, starts=None) -> (loss, grad, finite, windows, dropped); starts: generation's `take`
+    generation: Callable  # (z batch) -> (loss, aux, starts): the forward's (loss, aux) and every window's start
+    take: Callable  # (starts, i) -> candidate i's starts, for `at`
+
+
+def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> WindowedGradient:
+    """The windowed gradient (twmm_jax.windows) of the problem's loss over its training set in
+    windows of tune.window s, on MJX, each length bucket's scenarios in one jitted program; the
+    gradient the mean over the scenarios with a kept window (as grad.combine takes it over buckets).
+    Its windows start where a forward of the same candidate reached: `at`'s own, or a
+    generation's (`generation`: the black-box forward's loss and record on MJX, with every
+    candidate's window starts, of which `take` picks one)."""
+    from twmm_jax import batch as B
     from twmm_jax import cost, sim
     from twmm_jax import robot as rb
     from twmm_jax import windows as W
@@ -184,19 +195,23 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None):
     for idx, n_steps in problem.buckets:
         win = W.make(robot, n_steps, min(rows * sim.DECIMATION, n_steps), problem.names,
                      weights=cost.LossWeights(**cfg["weights"]), design=ctl.Design(**cfg["controller"]), transform=transform)
-        parts.append((np.asarray(idx), jax.jit(win.forward), jax.jit(win.gradient)))
+        many = jax.jit(jax.vmap(win.evaluate, in_axes=(0, None, None, None)))
+        parts.append((np.asarray(idx), jax.jit(win.forward), jax.jit(win.gradient), many))
     scenarios, reference = problem.scenarios.scenarios, problem.reference
     whole = len(parts) == 1
+    order = np.argsort(np.concatenate([idx for idx, *_ in parts]))  # the buckets' columns back in the set's order
+    aggregate = jax.jit(jax.vmap(B.aggregate))
 
     def part(tree, idx):
         return tree if tree is None or whole else jax.tree.map(lambda a: jnp.asarray(a)[idx], tree)
 
-    def at(z: np.ndarray):
+    def at(z: np.ndarray, starts=None):
         zj = jnp.asarray(z, jnp.result_type(float))
         grads, oks, losses, sizes, windows, dropped = [], [], [], [], 0, 0
-        for idx, forward, gradient in parts:
+        for b, (idx, forward, gradient, _) in enumerate(parts):
             sc = part(scenarios, idx)
-            g = jax.device_get(gradient(zj, problem.base, sc, forward(zj, problem.base, sc), part(reference, idx)))
+            start = forward(zj, problem.base, sc) if starts is None else starts[b]
+            g = jax.device_get(gradient(zj, problem.base, sc, start, part(reference, idx)))
             ok = int(np.sum(np.any(np.asarray(g.window_kept), axis=1)))  # scenarios in the bucket's mean
             grads.append(ok * np.asarray(g.grad))
             oks.append(ok)
@@ -206,17 +221,32 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None):
         grad = np.sum(grads, axis=0) / max(sum(oks), 1)
         return sum(losses) / sum(sizes), grad, sum(oks) > 0, windows, dropped
 
-    return at
+    def generation(z: np.ndarray):
+        zj = jnp.asarray(z, jnp.result_type(float))
+        starts, evs = zip(*[many(zj, problem.base, part(scenarios, idx), part(reference, idx))
+                            for idx, _, _, many in parts])
+        evs = jax.device_get(evs)
+        ev = aggregate(jax.tree.map(lambda *a: np.concatenate(a, axis=1)[:, order], *evs))
+        ev = jax.device_get(ev)
+        return np.asarray(ev.loss), {**PR.record(ev), "dropped": np.zeros(np.shape(ev.loss), np.int32)}, list(starts)
+
+    def take(starts, i: int):
+        return [jax.tree.map(lambda a: a[i], s) for s in starts]
+
+    return WindowedGradient(at, generation, take)
 
 
 class Hybrid(CMAES):
     """CMA-ES whose every generation also sends its best candidate down the windowed gradient:
     `refine_steps` steps of the configured optax optimiser (from a fresh state, the learning rate
     constant, global-norm clipped) along twmm_jax.windows' gradient of the training set in windows
-    of `tune.window` s, each window started from the state the candidate's own forward reached
-    there (MJX), and injects the result into the next generation (pycma's `inject`), where CMA-ES
-    evaluates and ranks it with the others. The gradient's cost is not in the rollout budget:
-    compare it with CMA-ES alone at the same wall-clock (the history's elapsed_s)."""
+    of `tune.window` s, and injects the result into the next generation (pycma's `inject`), where
+    CMA-ES evaluates and ranks it with the others. The first step's windows start from the states
+    the generation's own rollouts reached, where the generation runs on MJX in one process
+    (tune.engine mjx, one stream, one device: the forward records every candidate's window starts,
+    WindowedGradient.generation); elsewhere, and for later steps, from a forward of the candidate's
+    own (MJX). The gradient's cost is not in the rollout budget: compare it with CMA-ES alone at
+    the same wall-clock (the history's elapsed_s)."""
 
     name = "hybrid"
 
@@ -226,16 +256,26 @@ class Hybrid(CMAES):
         super().__init__(problem, t, sharding, cfg)
         self.windowed = windowed_gradient(problem, cfg)
         self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), getattr(optax, t["optimizer"])(t["learning_rate"]))
+        self.shares_forward = problem.engine == "mjx" and self.streams == 1 and sharding is None
+        self.starts = None  # the last generation's window starts (shares_forward)
 
-    def refine(self, z: np.ndarray) -> WindowedStep:
+    def evaluate(self, z: np.ndarray):
+        if not self.shares_forward:
+            return super().evaluate(z)
+        loss, aux, self.starts = self.windowed.generation(z)
+        return loss, aux, np.full(z.shape[0], np.nan), np.isfinite(loss)
+
+    def refine(self, z: np.ndarray, starts=None) -> WindowedStep:
         """z after refine_steps optimiser steps along the windowed gradient, stopping at the first
         gradient no window gives finitely; with what the last finite gradient found (or, where the
-        first is not finite, that one: `finite` False and z unchanged)."""
+        first is not finite, that one: `finite` False and z unchanged). starts: the window starts
+        of z's rollouts (WindowedGradient.take), for the first step; None: its own forward."""
         zj = jnp.asarray(z, jnp.result_type(float))
         opt_state = self.opt.init(zj)
         found = None
         for _ in range(self.t["refine_steps"]):
-            loss, grad, finite, windows, dropped = self.windowed(np.asarray(zj))
+            loss, grad, finite, windows, dropped = self.windowed.at(np.asarray(zj), starts)
+            starts = None  # a step moved z: its windows start where its own forward reaches
             if not finite:
                 found = found or (loss, grad, False, windows, dropped)
                 break
@@ -253,7 +293,7 @@ class Hybrid(CMAES):
         gnorm = np.array(gnorm)
         if np.isfinite(loss).any():
             best = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
-            step = self.refine(z[best])
+            step = self.refine(z[best], self.windowed.take(self.starts, best) if self.starts is not None else None)
             gnorm[best] = float(np.linalg.norm(step.grad)) if step.finite else np.inf
             aux["windows"][best], aux["dropped"][best] = step.windows, step.dropped
             if step.finite:
@@ -297,5 +337,5 @@ def rows(method: str, iteration: int, problem: Problem, z, loss, aux, gnorm, fin
     return out
 
 
-__all__ = ["CMAES", "Gradient", "Hybrid", "METHODS", "Random", "WindowedStep", "forward_recipe", "windowed_gradient", "iterations_for", "make_optimizer",
+__all__ = ["CMAES", "Gradient", "Hybrid", "METHODS", "Random", "WindowedGradient", "WindowedStep", "forward_recipe", "windowed_gradient", "iterations_for", "make_optimizer",
            "population_size", "rows"]

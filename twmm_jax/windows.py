@@ -18,8 +18,12 @@ through it, or through the tipping that leads to it, says nothing about the gain
 partner the 1 s window before a fall had a gradient norm of 2e24 where the others had 0.01 to
 1.7: docs/gpu.md, "The whole task's gradient in windows").
 
-The forward is the gradient method's own (MJX, `forward`); any rollout that reached the same
-states serves (`starts` is a stacked sim carry, one per window).
+The forward is the gradient method's own (MJX, `forward`), or the rollouts a search runs anyway
+(`evaluate`: the forward's rows reduced to each scenario's batch.Evaluation beside the starts, as
+batch.make_evaluate's; tune's hybrid takes its generation's and differentiates its best
+candidate's windows without a forward of its own). A start is the sim carry there with the
+physics kept as an engine.CState (engine.state_of, a few hundred numbers a window) and put back
+into an mjx.Data by engine.data_at; one stacked carry per window.
 """
 from __future__ import annotations
 
@@ -27,6 +31,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+from mujoco import mjx
 
 from twmm_jax import batch as B
 from twmm_jax import cost, human, sim
@@ -52,11 +57,13 @@ class Gradient(NamedTuple):
 
 
 class Windowed(NamedTuple):
-    """forward(x, base, scenarios) -> starts; gradient(x, base, scenarios, starts, reference=None) -> Gradient.
-    x is the differentiated vector (theta, or the tuner's coordinates through `transform`)."""
+    """forward(x, base, scenarios) -> starts; evaluate(x, base, scenarios, reference=None) -> (starts,
+    batch.Evaluation of each scenario); gradient(x, base, scenarios, starts, reference=None) ->
+    Gradient. x is the differentiated vector (theta, or the tuner's coordinates through `transform`)."""
 
     forward: Callable[..., Any]
     gradient: Callable[..., Gradient]
+    evaluate: Callable[..., tuple]
     n_windows: int
     window_steps: int
 
@@ -99,22 +106,36 @@ def make(
     def params_of(x, base):
         return G.with_values(base, names, to_theta(x))
 
-    def forward_one(x, base, sc):
+    def compact(c):  # a carry with its physics as the state a step reads (engine.state_of)
+        return c._replace(phys=E.state_of(c.phys)) if isinstance(c.phys, mjx.Data) else c
+
+    def forward_rows(x, base, sc):
+        """Each window's start (compact) and the rows of the whole task, in windows."""
         params = params_of(x, base)
         carry, const = loop.start(params, sc)
 
         def window(c, _):
-            c_next, _ = sim.run_segments(loop, eng, params, sc, const, c, segments, decimation)
-            return c_next, c
+            c_next, rows = sim.run_segments(loop, eng, params, sc, const, c, segments, decimation)
+            return c_next, (compact(c), rows)
 
-        _, starts = jax.lax.scan(window, carry, None, length=n_windows)
-        return jax.lax.stop_gradient(starts)
+        _, (starts, rows) = jax.lax.scan(window, carry, None, length=n_windows)
+        return jax.lax.stop_gradient(starts), rows
+
+    def forward_one(x, base, sc):
+        return forward_rows(x, base, sc)[0]
+
+    def evaluate_one(x, base, sc, reference):
+        starts, rows = forward_rows(x, base, sc)
+        floats, flags = _split(rows)
+        return starts, B.evaluation_of(_trace(floats, flags, n_rows), dt, weights, reference)
 
     def window_rows(x, base, sc, start, index):
         """One window's trace rows from its start state (window 0: from the rest, with the
         gradient through the controller's initial state; the others: gradient stopped)."""
         params = params_of(x, base)
         fresh, const = loop.start(params, sc)
+        if isinstance(start.phys, E.CState) and isinstance(fresh.phys, mjx.Data):
+            start = start._replace(phys=E.data_at(fresh.phys, start.phys))
         carry = jax.tree.map(lambda f, s: jnp.where(index == 0, f, jax.lax.stop_gradient(s)), fresh, start)
         _, rows = sim.run_segments(loop, eng, params, sc, const, carry, segments, decimation, checkpoint=checkpoint)
         return _split(rows)
@@ -140,6 +161,11 @@ def make(
         """The start state of every window of every scenario (stacked: scenarios x windows)."""
         return jax.vmap(forward_one, in_axes=(None, None, 0))(x, base, scenarios)
 
+    def evaluate(x, base, scenarios, reference=None):
+        """forward's starts and each scenario's batch.Evaluation of the same rollouts (reference: as
+        gradient's)."""
+        return jax.vmap(evaluate_one, in_axes=(None, None, 0, 0))(x, base, scenarios, reference)
+
     def gradient(x, base, scenarios, starts, reference=None) -> Gradient:
         values, grads, kept, evs, norms, fell, keep = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(
             x, base, scenarios, starts, reference)
@@ -150,7 +176,7 @@ def make(
                         dropped=total - jnp.sum(kept), evaluation=B.aggregate(evs), window_norms=norms, window_fell=fell,
                         window_kept=keep)
 
-    return Windowed(forward, gradient, n_windows, window_steps)
+    return Windowed(forward, gradient, evaluate, n_windows, window_steps)
 
 
 def kept_windows(fallen: jax.Array, finite: jax.Array, n_rows: int, onset_rows: int) -> tuple[jax.Array, jax.Array]:
