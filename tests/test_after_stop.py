@@ -16,7 +16,7 @@ def test_the_set_holds_the_held_out_turns_and_the_turning_carries():
     assert [lb for lb in st.labels if lb.startswith("held_out:")] == [f"held_out:{lb}" for lb in S.build(S.held_out(), G).labels
                                                                        if "turn" in lb]
     assert sum(lb.startswith("turning:") for lb in st.labels) == len(S.TURNING_GRID) == st.size - 3
-    assert max(st.durations) < A.DEFAULT_SECONDS  # each runs past its own end
+    assert max(st.durations) < A.DEFAULT_SECONDS  # simulated seconds: the default horizon runs each past its end
 
 
 def test_a_run_without_best_params_is_named(tmp_path):

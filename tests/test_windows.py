@@ -16,6 +16,7 @@ from conftest import SHORT_STEPS, short_scenario, tuner_config, tuner_set
 from twmm_jax import cost
 from twmm_jax import grad as G
 from twmm_jax import scenarios as S
+from twmm_jax import sim
 from twmm_jax import windows as W
 from twmm_jax.control import controller as ctl
 from twmm_jax.control import params as P
@@ -60,7 +61,7 @@ def test_each_window_starts_where_the_whole_tasks_rollout_is(robot, tuner_proble
         assert got.shape[0] == win.n_windows == 4
         np.testing.assert_allclose(got[1:], np.asarray(trace.qpos)[rows - 1:-1:rows], atol=1e-9)
         assert not np.asarray(starts.fallen[s]).any()
-        want = B.evaluation_of(trace, robot.dt * 10)
+        want = B.evaluation_of(trace, robot.dt * sim.DECIMATION)
         np.testing.assert_allclose(float(ev.loss[s]), float(want.loss), rtol=1e-9)
         np.testing.assert_allclose(float(ev.metrics.force_rms[s]), float(want.metrics.force_rms), rtol=1e-9)
 

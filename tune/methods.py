@@ -199,7 +199,6 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> Wind
         parts.append((np.asarray(idx), jax.jit(win.forward), jax.jit(win.gradient), many))
     scenarios, reference = problem.scenarios.scenarios, problem.reference
     whole = len(parts) == 1
-    order = np.argsort(np.concatenate([idx for idx, *_ in parts]))  # the buckets' columns back in the set's order
     aggregate = jax.jit(jax.vmap(B.aggregate))
 
     def part(tree, idx):
@@ -225,9 +224,7 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> Wind
         zj = jnp.asarray(z, jnp.result_type(float))
         starts, evs = zip(*[many(zj, problem.base, part(scenarios, idx), part(reference, idx))
                             for idx, _, _, many in parts])
-        evs = jax.device_get(evs)
-        ev = aggregate(jax.tree.map(lambda *a: np.concatenate(a, axis=1)[:, order], *evs))
-        ev = jax.device_get(ev)
+        ev = jax.device_get(aggregate(PR.in_set_order(jax.device_get(evs), problem.buckets)))
         return np.asarray(ev.loss), {**PR.record(ev), "dropped": np.zeros(np.shape(ev.loss), np.int32)}, list(starts)
 
     def take(starts, i: int):

@@ -110,11 +110,9 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
             return [run(params, part(scenarios, idx), part(reference, idx)) for run, (idx, _) in zip(runs, buckets)]
     aggregate = jax.jit(jax.vmap(B.aggregate))
     params_of = jax.jit(jax.vmap(lambda z: G.with_values(base, names, z_to_theta(z))))
-    order = np.argsort(np.concatenate([idx for idx, _ in buckets]))  # the buckets' columns back in the set's order
 
     def each_batch(params: P.Params, scenarios: human.Scenario, reference: Any = None) -> B.Evaluation:
-        evs = jax.device_get(each_bucket(params, scenarios, reference))
-        return jax.tree.map(lambda *a: np.concatenate(a, axis=1)[:, order], *evs)
+        return in_set_order(jax.device_get(each_bucket(params, scenarios, reference)), buckets)
 
     def evaluate_batch(z: jax.Array, scenarios: human.Scenario, reference: Any) -> B.Evaluation:
         return aggregate(each_batch(params_of(jnp.asarray(z)), scenarios, reference))
@@ -139,6 +137,13 @@ def length_buckets(robot: rb.Robot, scen: S.ScenarioSet, horizon: float) -> tupl
     return tuple((idx, sim.n_steps_for(robot, max(durations[i] for i in idx))) for idx in S.length_buckets(durations))
 
 
+def in_set_order(evs, buckets) -> B.Evaluation:
+    """One Evaluation (candidates, scenarios) of the set from its buckets' (length_buckets) host
+    Evaluations, the buckets' scenario columns put back in the set's order."""
+    order = np.argsort(np.concatenate([idx for idx, *_ in buckets]))
+    return jax.tree.map(lambda *a: np.concatenate(a, axis=1)[:, order], *evs)
+
+
 def record(ev: B.Evaluation) -> dict[str, Any]:
     """What the history keeps of an Evaluation (batched leaves stay batched)."""
     out = {name: getattr(ev.metrics, name) for name in METRICS}
@@ -146,4 +151,4 @@ def record(ev: B.Evaluation) -> dict[str, Any]:
     return out
 
 
-__all__ = ["METRICS", "Problem", "TERMS", "build", "length_buckets", "record", "theta_of", "to_theta"]
+__all__ = ["METRICS", "Problem", "TERMS", "build", "in_set_order", "length_buckets", "record", "theta_of", "to_theta"]

@@ -21,8 +21,8 @@ DEFAULT_SECONDS = 30.0
 
 
 def gain_sets(paths) -> dict:
-    """{'working': the working paper gains, then each path's tuned gains (a run directory or its
-    best_params.json), named by the path}."""
+    """{'working': the working paper gains, then each path's tuned controller (a run directory or
+    its best_params.json: its all_tuned_params), named by the path}."""
     from twmm_jax.control import params as P
 
     sets = {"working": P.PAPER}
@@ -31,8 +31,8 @@ def gain_sets(paths) -> dict:
         best = p / "best_params.json" if p.is_dir() else p
         if not best.exists():
             raise ValueError(f"{path}: no best_params.json there")
-        tuned = json.loads(best.read_text())["tuned"]
-        sets[str(path)] = P.PAPER._replace(**{k: float(v) for k, v in tuned.items() if k in P.FIELDS})
+        tuned = json.loads(best.read_text())["all_tuned_params"]
+        sets[str(path)] = P.PAPER._replace(**{k: v for k, v in tuned.items() if k in P.Params._fields})
     return sets
 
 
