@@ -156,3 +156,18 @@ def test_warp_forward_runs_the_jax_rows_and_answers_for_warp(tmp_path):
         assert "warp" in warp_row["error"].lower()
     else:
         assert warp_row["finite"] and warp_row["max_abs_q0_vs_jax_rad"] < 1e-3
+
+
+def test_trace_cost_counts_the_equations_of_nested_bodies():
+    """benchmarks.trace_cost's count: a scan's body and both branches of a cond are counted with
+    the equations around them (as make_jaxpr prints them: scan + sin, mul + add = 4; gt,
+    convert, cond + neg, mul = 5)."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks.trace_cost import count_eqns
+
+    scan = lambda x: jax.lax.scan(lambda c, _: (jnp.sin(c) * 2.0, None), x, None, length=3)[0] + 1.0  # noqa: E731
+    cond = lambda x: jax.lax.cond(x > 0, lambda y: y * 3.0, lambda y: -y, x)  # noqa: E731
+    assert count_eqns(jax.make_jaxpr(scan)(1.0).jaxpr) == 4
+    assert count_eqns(jax.make_jaxpr(cond)(1.0).jaxpr) == 5

@@ -140,22 +140,37 @@ def make(
         _, rows = sim.run_segments(loop, eng, params, sc, const, carry, segments, decimation, checkpoint=checkpoint)
         return _split(rows)
 
-    def one(x, base, sc, starts, reference):
-        xs = jnp.broadcast_to(x, (n_windows,) + x.shape)  # a copy a window: its own gradient
-        run = jax.vmap(window_rows, in_axes=(0, None, None, 0, 0))
-        floats, pullback, flags = jax.vjp(lambda xs: run(xs, base, sc, starts, jnp.arange(n_windows)), xs, has_aux=True)
+    def windows_of(x, base, scenarios, starts, reference):
+        """Every window of every scenario as one vmap over scenarios x windows (a copy of x each,
+        for its own gradient) under one vjp; each scenario's loss on its windows' rows put back in
+        order. (A vmap over scenarios of a vjp of a vmap over windows gives the same numbers, but
+        its tracing batches the linearised and transposed scans a second time: benchmarks/NOTES.md 24.)"""
+        n_sc = jax.tree.leaves(scenarios)[0].shape[0]
+        items = n_sc * n_windows
+        flat = lambda a: a.reshape((items,) + a.shape[2:])  # noqa: E731
+        xs = jnp.broadcast_to(x, (n_sc, n_windows) + x.shape)
+        per_window = jax.tree.map(lambda a: jnp.repeat(a, n_windows, axis=0), scenarios)
+        run = jax.vmap(window_rows, in_axes=(0, None, 0, 0, 0))
+        index = jnp.tile(jnp.arange(n_windows), n_sc)
+        floats, pullback, flags = jax.vjp(
+            lambda xs: run(flat(xs), base, per_window, jax.tree.map(flat, starts), index), xs, has_aux=True)
+        unflat = lambda a: a.reshape((n_sc, n_windows) + a.shape[1:])  # noqa: E731
+        floats, flags = jax.tree.map(unflat, floats), jax.tree.map(unflat, flags)
 
-        def loss_of(floats):
-            ev = B.evaluation_of(_trace(floats, flags, n_rows), dt, weights, reference)
-            return ev.loss, ev
+        def losses(floats):
+            evs = jax.vmap(lambda f, fl, r: B.evaluation_of(_trace(f, fl, n_rows), dt, weights, r))(floats, flags, reference)
+            return jnp.sum(evs.loss), evs  # separate terms: each scenario's rows get its own loss's cotangent
 
-        (value, ev), cotangent = jax.value_and_grad(loss_of, has_aux=True)(floats)
-        (grads,) = pullback(cotangent)  # (windows, n)
+        (_, evs), cotangent = jax.value_and_grad(losses, has_aux=True)(floats)
+        (grads,) = pullback(jax.tree.map(flat, cotangent))  # (scenarios, windows, n)
+        return evs, grads, flags["fallen"]
+
+    def reduce_one(grads, fallen):
         finite = jnp.all(jnp.isfinite(grads), axis=1)
-        keep, fell = kept_windows(flags["fallen"], finite, n_rows, onset_rows)
+        keep, fell = kept_windows(fallen, finite, n_rows, onset_rows)
         grad = jnp.sum(jnp.where(keep[:, None], grads, 0.0), axis=0)
         norms = jnp.where(finite, jnp.linalg.norm(jnp.nan_to_num(grads), axis=1), jnp.inf)
-        return value, grad, jnp.sum(keep), ev, norms, fell, keep
+        return grad, jnp.sum(keep), norms, fell, keep
 
     def forward(x, base, scenarios):
         """The start state of every window of every scenario (stacked: scenarios x windows)."""
@@ -167,8 +182,9 @@ def make(
         return jax.vmap(evaluate_one, in_axes=(None, None, 0, 0))(x, base, scenarios, reference)
 
     def gradient(x, base, scenarios, starts, reference=None) -> Gradient:
-        values, grads, kept, evs, norms, fell, keep = jax.vmap(one, in_axes=(None, None, 0, 0, 0))(
-            x, base, scenarios, starts, reference)
+        evs, grads, fallen = windows_of(x, base, scenarios, starts, reference)
+        grads, kept, norms, fell, keep = jax.vmap(reduce_one)(grads, fallen)
+        values = evs.loss
         ok = kept > 0
         g = jnp.sum(jnp.where(ok[:, None], grads, 0.0), axis=0) / jnp.maximum(jnp.sum(ok), 1)
         total = kept.shape[0] * n_windows
