@@ -55,7 +55,9 @@ case "$1" in
     # same wall-clock: RUNS of method:seed in order, each searching for TIME_LIMIT s (tune.time_limit; the
     # budget never binds), HYBRID_ARGS added to the hybrid's runs (e.g. "--optimizer sgd"). The compilation
     # cache is $XLA_CACHE (a run with a warm cache compiles nothing: a warm-up run, e.g. RUNS=hybrid:99
-    # TIME_LIMIT=1, fills it); run directories tarred into $OUT as each ends, the cache too with SAVE_CACHE=1
+    # TIME_LIMIT=1, fills it: cold on one H200 the hybrid's took over 430 s, so RUN_LIMIT=560 for it, and
+    # CMA-ES's forward its own warm-up, RUNS=cmaes:99); run directories tarred into $OUT as each ends, the
+    # cache too with SAVE_CACHE=1
     export TWMM_JAX_CACHE=${XLA_CACHE:-$PWD/.xla_cache}
     mkdir -p /tmp/hybrid "$TWMM_JAX_CACHE"
     per_gen=$(python3 -c "from tune import config as C; print(C.GPU_POPSIZE * (1 + C.GPU_PARTNERS))" | tail -1)  # rollouts (mjx prints on import)
