@@ -8,12 +8,11 @@ from twmm_jax import human
 from twmm_jax import scenarios as S
 from twmm_jax.control import params as P
 
-G = 9.81
 
-
-def test_the_set_holds_the_held_out_turns_and_the_turning_carries():
-    st = A.scenario_set(G)
-    assert [lb for lb in st.labels if lb.startswith("held_out:")] == [f"held_out:{lb}" for lb in S.build(S.held_out(), G).labels
+def test_the_set_holds_the_held_out_turns_and_the_turning_carries(robot):
+    gravity = float(robot.geometry.gravity)  # the MJCF's, as the command takes it
+    st = A.scenario_set(gravity)
+    assert [lb for lb in st.labels if lb.startswith("held_out:")] == [f"held_out:{lb}" for lb in S.build(S.held_out(), gravity).labels
                                                                        if "turn" in lb]
     assert sum(lb.startswith("turning:") for lb in st.labels) == len(S.TURNING_GRID) == st.size - 3
     assert max(st.durations) < A.DEFAULT_SECONDS  # simulated seconds: the default horizon runs each past its end
