@@ -8,6 +8,8 @@ hybrid's first generation (docs/gpu.md).
     python -m benchmarks.trace_cost --scenario 1 --horizon 10 --window 1 --out trace.json
 
 Nothing is compiled; run it at two commits (git worktrees) in one shell command to compare them.
+With --exported, beside each program's trace: its export (what a run's first process pays) and its
+read and lowering from the file (what every later process pays instead: twmm_jax.exported).
 """
 from __future__ import annotations
 
@@ -26,6 +28,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--precision", default="float32", choices=("float32", "float64"),
                     help="float32: the GPU default's hybrid")
     ap.add_argument("--repeats", type=int, default=1, help="times each program is traced (the fastest is reported)")
+    ap.add_argument("--exported", action="store_true",
+                    help="also each program exported (twmm_jax.exported: trace and lower through jax.export, then "
+                         "serialised) and what a later process pays instead of tracing: reading it and lowering the call")
     ap.add_argument("--out", default=None, help="JSON of the timings")
     return ap
 
@@ -41,6 +46,27 @@ def count_eqns(jaxpr) -> int:
                 if hasattr(inner, "eqns"):
                     n += count_eqns(inner)
     return n
+
+
+def exported_costs(fn, fargs) -> dict:
+    """fn exported and written (a run's first process), then read and its call lowered (a later one's)."""
+    import pathlib
+    import tempfile
+
+    import jax
+
+    from twmm_jax import exported as X
+
+    with tempfile.TemporaryDirectory() as d:
+        path = pathlib.Path(d) / ("program" + X.SUFFIX)
+        t0 = time.perf_counter()
+        exp, tree = X.export(fn, fargs)
+        X.write(path, exp, tree)
+        export_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        exp, _ = X.read(path)
+        jax.jit(exp.call).lower(*jax.tree.leaves(fargs))
+        return {"export_s": export_s, "read_lower_s": time.perf_counter() - t0, "exported_mb": path.stat().st_size / 1e6}
 
 
 def main(argv=None) -> int:
@@ -90,6 +116,10 @@ def main(argv=None) -> int:
         out["programs"][name] = row
         print(f"{commit} {name:9s} trace {row['trace_s']:6.1f} s  lower {lower:5.1f} s  equations {row['eqns']}",
               flush=True)
+        if args.exported:
+            row.update(exported_costs(fn, fargs))
+            print(f"{commit} {name:9s} export {row['export_s']:6.1f} s  then read + lower {row['read_lower_s']:5.2f} s "
+                  f"({row['exported_mb']:.1f} MB)", flush=True)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1)

@@ -182,7 +182,8 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> Wind
     generation's (`generation`: the black-box forward's loss and record on MJX, with every
     candidate's window starts, of which `take` picks one)."""
     from twmm_jax import batch as B
-    from twmm_jax import cost, sim
+    from twmm_jax import cost, precision, sim
+    from twmm_jax import exported as X
     from twmm_jax import robot as rb
     from twmm_jax import windows as W
     from twmm_jax.control import controller as ctl
@@ -195,8 +196,11 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> Wind
     for idx, n_steps in problem.buckets:
         win = W.make(robot, n_steps, min(rows * sim.DECIMATION, n_steps), problem.names,
                      weights=cost.LossWeights(**cfg["weights"]), design=ctl.Design(**cfg["controller"]), transform=transform)
-        many = jax.jit(jax.vmap(win.evaluate, in_axes=(0, None, None, None)))
-        parts.append((np.asarray(idx), jax.jit(win.forward), jax.jit(win.gradient), many))
+        # the closures' configuration, for their traced programs kept on disk (twmm_jax.exported)
+        built = {"cfg": cfg, "n_steps": n_steps, "rows": rows, "names": list(problem.names)}
+        keep = lambda fn, name: X.jit(fn, name, built, precision.exported_dir())  # noqa: E731
+        many = keep(jax.vmap(win.evaluate, in_axes=(0, None, None, None)), "windows_generation")
+        parts.append((np.asarray(idx), keep(win.forward, "windows_forward"), keep(win.gradient, "windows_gradient"), many))
     scenarios, reference = problem.scenarios.scenarios, problem.reference
     whole = len(parts) == 1
     aggregate = jax.jit(jax.vmap(B.aggregate))

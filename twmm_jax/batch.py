@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from twmm_jax import cost, human, sim
+from twmm_jax import cost, exported, human, precision, sim
 from twmm_jax import robot as rb
 from twmm_jax.control import controller as ctl
 from twmm_jax.control import params as P
@@ -151,8 +151,11 @@ def make_evaluate_batch(
     dt = robot.dt * decimation
     if engine != "c":
         one = make_evaluate(robot, n_steps, decimation, weights, engine=engine, design=design)
-        fn = jax.jit(jax.vmap(lambda p, scs, refs: jax.vmap(lambda sc, ref: one(p, sc, None, ref))(scs, refs),
-                              in_axes=(0, None, None)))
+        batched = jax.vmap(lambda p, scs, refs: jax.vmap(lambda sc, ref: one(p, sc, None, ref))(scs, refs),
+                           in_axes=(0, None, None))
+        fn = exported.jit(batched, "evaluate_batch", {"n_steps": n_steps, "decimation": decimation, "engine": engine,
+                                                      "weights": weights._asdict(), "design": design._asdict()},
+                          precision.exported_dir() if isinstance(engine, str) else None)
         return lambda params, scenarios, reference=None: fn(params, scenarios, reference)
     from twmm_jax import c_loop
 

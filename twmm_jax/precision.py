@@ -98,3 +98,15 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, writes: bool
     jax.config.update(_MIN_COMPILE_TIME, float("inf") if _read_only else 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return cache
+
+
+def exported_dir() -> pathlib.Path | None:
+    """Where twmm_jax.exported keeps traced programs: `exported/` in the compilation cache, where
+    this process writes the cache (enable_compilation_cache, as the CLIs do); None where it does
+    not (the library's default, the test suite) or where TWMM_JAX_NO_EXPORT=1: programs are then
+    traced as jax.jit's, in every process."""
+    cache = jax.config.jax_compilation_cache_dir
+    if not cache or _read_only or os.environ.get("TWMM_JAX_NO_EXPORT") == "1":
+        return None
+    return pathlib.Path(cache) / "exported"
+
