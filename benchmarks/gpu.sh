@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU measurements of the README, by stage, on a machine with one GPU and no MuJoCo installed:
-#   bash benchmarks/gpu.sh core|throughput|owed|host|sweep|hybrid|parts|warp|tune   (results under $OUT, default ./gpu_out)
+#   bash benchmarks/gpu.sh core|throughput|owed|host|sweep|hybrid|steps|parts|warp|tune   (results under $OUT, default ./gpu_out)
 # Wheels for the device's Python (mujoco, mujoco-mjx, cma, ...) in .whl/ are installed with
 # --target, as the device's README says; each command has its own time limit and writes as it goes.
 set -u
@@ -71,6 +71,12 @@ case "$1" in
     done
     ls -la "$TWMM_JAX_CACHE" >>"$log"; du -sh "$TWMM_JAX_CACHE" >>"$log"
     [ "${SAVE_CACHE:-0}" = 1 ] && tar -czf "$OUT/xla_cache.tgz" -C "$TWMM_JAX_CACHE" . ;;
+  steps)  # benchmarks.step_profile at batch 1,024 once per STEP_VARIANTS item (its flags, "base" for none)
+    for v in ${STEP_VARIANTS:-base}; do
+      flags=${v//_/ }; [ "$v" = base ] && flags=""
+      run "${STEP_LIMIT:-150}" python3 -m benchmarks.step_profile --batches "${STEP_BATCHES:-1024}" --steps 200 $flags --out "/tmp/steps/$v"
+      cp "/tmp/steps/$v/step_profile.json" "$OUT/steps_$v.json" 2>>"$log"
+    done ;;
   parts)  # a call that only brings parts (MuJoCo Warp's, above) onto a warm machine
     ls -la /tmp/warp_parts/* /tmp/site/warp/bin 2>&1 | tee -a "$log" ;;
   warp)  # MJX's Warp implementation beside its JAX one, forward only (its parts carried first: see above)

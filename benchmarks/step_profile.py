@@ -45,11 +45,36 @@ def kernels_per_computation(hlo_text: str) -> dict[str, collections.Counter]:
     return {k: v for k, v in out.items() if v}
 
 
+def unroll_line_search() -> None:
+    """Replace MJX's `solver._while_loop_scan` (its line search's loop: a lax.scan of
+    ls_iterations steps, each a lax.cond) by the same scan unrolled, so that XLA sees straight-line
+    code instead of a while loop (the same arithmetic; under vmap lax.cond is a select either way)."""
+    import jax
+    from mujoco.mjx._src import solver
+
+    def while_loop_scan(cond_fun, body_fun, init_val, max_iter):
+        def _iter(val):
+            val = body_fun(val)
+            return val, cond_fun(val)
+
+        def _fun(tup, it):
+            val, cond = tup
+            return jax.lax.cond(cond, _iter, lambda x: (x, False), val), it
+
+        init = (init_val, cond_fun(init_val))
+        return jax.lax.scan(_fun, init, None, length=max_iter, unroll=True)[0][0]
+
+    solver._while_loop_scan = while_loop_scan
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.step_profile", description=__doc__.splitlines()[0])
     ap.add_argument("--batches", default="1,1024", help="comma-separated batch sizes")
     ap.add_argument("--steps", type=int, default=200, help="simulation steps timed (a multiple of 10)")
     ap.add_argument("--precision", default="float32", choices=("float32", "float64"))
+    ap.add_argument("--unroll", type=int, default=1, help="steps of a segment per loop iteration (make_rollout's unroll)")
+    ap.add_argument("--ls-unroll", action="store_true",
+                    help="MJX's line search as straight-line code (its lax.scan unrolled; an experiment, patched here)")
     ap.add_argument("--out", required=True, help="directory for step_profile.json and the HLO text")
     args = ap.parse_args(argv)
     batches = [int(b) for b in args.batches.split(",") if b]
@@ -70,7 +95,9 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     robot = rb.load()
     sc = human.scenario("paper")
-    rollout = sim.make_rollout(robot, args.steps, engine="mjx")
+    if args.ls_unroll:
+        unroll_line_search()
+    rollout = sim.make_rollout(robot, args.steps, engine="mjx", unroll=args.unroll)
     run = jax.jit(jax.vmap(lambda p: rollout(p, sc).q0[-1]))
     rows = []
     for b in batches:
@@ -82,14 +109,14 @@ def main(argv=None) -> int:
         (out / f"hlo_batch{b}.txt").write_text(text)
         per = kernels_per_computation(text)
         body, counts = max(per.items(), key=lambda kv: sum(kv[1].values()))
-        jax.block_until_ready(compiled(params))
+        q0_end = jax.block_until_ready(compiled(params))
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(params))
         run_s = time.perf_counter() - t0
         rows.append({"device": D.describe([jax.devices()[0]]), "batch": b, "steps": args.steps,
-                     "precision": args.precision, "compile_s": round(compile_s, 1),
+                     "precision": args.precision, "unroll": args.unroll, "ls_unroll": args.ls_unroll, "compile_s": round(compile_s, 1),
                      "ms_per_step": 1e3 * run_s / args.steps, "robot_steps_per_s": b * args.steps / run_s,
-                     "largest_computation": body, "kernels_in_it": sum(counts.values()),
+                     "q0_end_mean": float(jnp.mean(q0_end)), "largest_computation": body, "kernels_in_it": sum(counts.values()),
                      "by_opcode": dict(counts.most_common(12)), "computations": len(per),
                      "largest_five": sorted(((k, sum(v.values())) for k, v in per.items()), key=lambda kv: -kv[1])[:5]})
         print(json.dumps(rows[-1]), flush=True)

@@ -185,11 +185,11 @@ def closed_loop(robot: rb.Robot, eng: E.Engine, *, controller: ctl.Controller | 
 
 def run_segments(loop: ClosedLoop, eng: E.Engine, params: Params, sc: human.Scenario, const: LoopConstants,
                  carry: _Carry, n_segments: int, decimation: int, *, checkpoint: bool = False,
-                 truncate_every: int | None = None) -> tuple[_Carry, Trace]:
+                 truncate_every: int | None = None, unroll: int = 1) -> tuple[_Carry, Trace]:
     """The closed loop from `carry` for n_segments segments of `decimation` steps, as one lax.scan:
     (the carry after them, a Trace of one row a segment). make_rollout runs it from the start;
     twmm_jax.windows from the states a forward rollout reached (checkpoint, truncate_every: as
-    make_rollout's)."""
+    make_rollout's; unroll: the segment's steps per loop iteration, lax.scan's)."""
     model = eng.model_for(sc)
 
     def one_step(c: _Carry, _):
@@ -197,7 +197,7 @@ def run_segments(loop: ClosedLoop, eng: E.Engine, params: Params, sc: human.Scen
         return loop.settle(sc, const, c, act, eng.step(model, c.phys, act.torques, act.wrench, ~c.fallen))
 
     def segment(c: _Carry):
-        c, rows = jax.lax.scan(one_step, c, None, length=decimation)
+        c, rows = jax.lax.scan(one_step, c, None, length=decimation, unroll=unroll)
         return c, jax.tree.map(lambda r: r[-1], rows)
 
     if checkpoint:
@@ -215,7 +215,7 @@ def run_segments(loop: ClosedLoop, eng: E.Engine, params: Params, sc: human.Scen
 def make_rollout(
     robot: rb.Robot, n_steps: int, decimation: int = DECIMATION, *, engine: str | E.Engine = "mjx",
     fall_pitch: float = FALL_PITCH, controller: ctl.Controller | None = None, checkpoint: bool = False,
-    truncate_every: int | None = None, hold_roll: bool = True,
+    truncate_every: int | None = None, hold_roll: bool = True, unroll: int = 1,
 ) -> Callable[..., Trace]:
     """A pure rollout(params, scenario, state0=None) -> Trace of n_steps simulation steps.
 
@@ -245,7 +245,7 @@ def make_rollout(
         """Closed-loop rollout from state0 (default: at rest, balanced with the scenario's object)."""
         carry, const = loop.start(params, sc, state0)
         _, trace = run_segments(loop, eng, params, sc, const, carry, n_steps // decimation, decimation,
-                                checkpoint=checkpoint, truncate_every=truncate_every)
+                                checkpoint=checkpoint, truncate_every=truncate_every, unroll=unroll)
         return trace
 
     rollout.engine = eng
