@@ -32,14 +32,16 @@ import jax
 SUFFIX = ".jaxexport"
 
 
+PACKAGES = ("twmm_jax", "tune")  # the project's packages a traced program's closures come from
+
+
 @functools.lru_cache(maxsize=1)
 def code_digest() -> str:
-    """SHA-256 over the source of twmm_jax and tune and the robot's assets (what a traced program
-    of this project is built from)."""
-    import tune
-
+    """SHA-256 over the sources of PACKAGES (installed beside this one) and the robot's MJCF: what
+    a traced program of this project is built from."""
+    root = pathlib.Path(__file__).parent.parent
     h = hashlib.sha256()
-    for pkg in (pathlib.Path(__file__).parent, pathlib.Path(tune.__file__).parent):
+    for pkg in (root / name for name in PACKAGES):
         for f in sorted(p for p in pkg.rglob("*") if p.suffix in (".py", ".xml") and p.is_file()):
             h.update(str(f.relative_to(pkg.parent)).encode())
             h.update(f.read_bytes())
@@ -161,4 +163,4 @@ def _load_or_export(fn: Callable, name: str, args: tuple, path: pathlib.Path):
     return jax.jit(exported.call), out_tree
 
 
-__all__ = ["SUFFIX", "code_digest", "export", "jit", "key_of", "read", "write"]
+__all__ = ["PACKAGES", "SUFFIX", "code_digest", "export", "jit", "key_of", "read", "write"]

@@ -109,4 +109,3 @@ def exported_dir() -> pathlib.Path | None:
     if not cache or _read_only or os.environ.get("TWMM_JAX_NO_EXPORT") == "1":
         return None
     return pathlib.Path(cache) / "exported"
-
