@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU measurements of the README, by stage, on a machine with one GPU and no MuJoCo installed:
-#   bash benchmarks/gpu.sh core|throughput|owed|host|sweep|hybrid|steps|parts|warp|tune   (results under $OUT, default ./gpu_out)
+#   bash benchmarks/gpu.sh core|throughput|owed|host|sweep|hybrid|steps|trace|parts|warp|tune   (results under $OUT, default ./gpu_out)
 # Wheels for the device's Python (mujoco, mujoco-mjx, cma, ...) in .whl/ are installed with
 # --target, as the device's README says; each command has its own time limit and writes as it goes.
 set -u
@@ -77,6 +77,8 @@ case "$1" in
       run "${STEP_LIMIT:-150}" python3 -m benchmarks.step_profile --batches "${STEP_BATCHES:-1024}" --steps 200 $flags --out "/tmp/steps/$v"
       cp "/tmp/steps/$v/step_profile.json" "$OUT/steps_$v.json" 2>>"$log"
     done ;;
+  trace)  # the host's cost of building the hybrid's programs, traced and exported (twmm_jax.exported)
+    run "${TRACE_LIMIT:-300}" python3 -m benchmarks.trace_cost --exported --out "$OUT/trace_cost_gpu.json" ;;
   parts)  # a call that only brings parts (MuJoCo Warp's, above) onto a warm machine
     ls -la /tmp/warp_parts/* /tmp/site/warp/bin 2>&1 | tee -a "$log" ;;
   warp)  # MJX's Warp implementation beside its JAX one, forward only (its parts carried first: see above)
