@@ -107,11 +107,11 @@ def test_bad_horizon_is_an_error(robot):
 
 
 def test_an_unrolled_segment_is_the_same_rollout(robot, c_rollout, scenario):
-    """make_rollout(unroll=5): the segment's ten steps in two loop iterations, the same arithmetic."""
+    """make_rollout(unroll=2): the segment's ten steps two a loop iteration, the same arithmetic."""
     eng = E.make(robot, "c")
     state0 = eng.rest(rb.rest_qpos_fn(robot)(scenario.object_weight / robot.geometry.gravity))
     params = P.as_arrays(P.PAPER)
-    unrolled = jax.jit(sim.make_rollout(robot, SHORT_STEPS, engine=eng, unroll=5))(params, scenario, state0)
+    unrolled = jax.jit(sim.make_rollout(robot, SHORT_STEPS, engine=eng, unroll=2))(params, scenario, state0)
     for a, b in zip(jax.tree.leaves(unrolled), jax.tree.leaves(c_rollout(params, scenario, state0))):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     assert np.ptp(np.asarray(unrolled.q0)) > 0  # the robot moved: the comparison sees the loop
