@@ -7,7 +7,8 @@ import pytest
 
 from tune import seeds as SD
 
-COLUMNS = ("group", "params", "scenarios", "force_rms", "force_peak", "balance_rms", "falls", "v_ratio")
+COLUMNS = ("group", "params", "scenarios", "force_rms", "force_peak", "balance_rms", "falls", "v_ratio", "upright",
+           "burden_vs_paper_upright")
 
 
 def _evaluation(path, tuned: dict, paper: dict) -> None:
@@ -20,8 +21,9 @@ def _evaluation(path, tuned: dict, paper: dict) -> None:
     pd.DataFrame(rows, columns=COLUMNS).to_csv(path, index=False)
 
 
-def _group(rms, peak=20.0, balance=0.01, falls=0, v=0.3):
-    return {"force_rms": rms, "force_peak": peak, "balance_rms": balance, "falls": falls, "v_ratio": v}
+def _group(rms, peak=20.0, balance=0.01, falls=0, v=0.3, upright=-0.4):
+    return {"force_rms": rms, "force_peak": peak, "balance_rms": balance, "falls": falls, "v_ratio": v,
+            "upright": 3 - falls, "burden_vs_paper_upright": upright}
 
 
 PAPER = {g: _group(10.0) for g in SD.GROUPS}
@@ -78,3 +80,30 @@ def test_other_flags_on_a_started_directory_and_a_foreign_directory_are_refused(
     (other / "best_params.json").write_text("{}")
     assert SD.main(["--out", str(other)]) == 2
     assert "not empty and not a tune.seeds directory" in capsys.readouterr().err
+
+
+def test_the_upright_saving_and_the_figure(tmp_path, monkeypatch):
+    """The saving where neither set fell is carried beside the checks (not one of them), and
+    seeds.png draws each seed's saving per group, hatched where the tuned gains fall."""
+    _evaluation(tmp_path / "seed0" / "evaluation.csv", {g: _group(8.0, upright=-0.45) for g in SD.GROUPS}, PAPER)
+    _evaluation(tmp_path / "seed1" / "evaluation.csv",
+                {g: _group(6.0, falls=int(g == "partners"), upright=-0.1) for g in SD.GROUPS}, PAPER)
+    df = SD.judge(tmp_path, [0, 1])
+    assert df["force_cut_upright"].tolist() == pytest.approx([0.45] * 4 + [0.1] * 4)
+    assert "-45%" in SD.format_table(df).splitlines()[1]
+    from twmm_jax import plots
+    saved, real_save = {}, plots.save
+
+    def keep(fig, path):
+        saved["fig"] = fig
+        return real_save(fig, path)
+
+    monkeypatch.setattr(plots, "save", keep)
+    path = SD.figure(df, tmp_path / SD.FIGURE)
+    assert path.stat().st_size > 10_000
+    axes = saved["fig"].axes
+    assert [a.get_title() for a in axes] == [f"{g} (3)" for g in SD.GROUPS]
+    for ax, group in zip(axes, SD.GROUPS):
+        bars = ax.patches
+        assert [b.get_height() for b in bars] == pytest.approx([20.0, 40.0])  # 8 and 6 N against 10
+        assert [bool(b.get_hatch()) for b in bars] == [False, group == "partners"]

@@ -15,6 +15,9 @@ default is held to:
 - peak force not higher, balance deviation not worse, and no fall, in each group;
 - the platform still reconfigures after the stop: V at the end at most half of V while moving on
   the paper's scenario.
+Beside the checks, the saving over the scenarios where neither set fell (`tune.evaluate`'s
+`upright`: a fall ends the human's force, so a set that falls looks light), and DIR/seeds.png:
+each group's savings by seed against the one asked, a seed's falls marked.
 A DIR keeps the seeds and flags it was started with: other ones on a later call are an error.
 """
 from __future__ import annotations
@@ -28,6 +31,7 @@ import time
 from typing import Any
 
 SEEDS = "seeds.json"  # the seeds and flags DIR was started with, and each call's wall time per seed
+FIGURE = "seeds.png"
 GROUPS = ("paper", "held_out", "partners", "turning")
 # the RMS force saving asked of each group (turning: none asked, only not more force; its other
 # checks, no fall above all, are the others')
@@ -87,8 +91,9 @@ def run(args, rest: list[str]) -> int:
             _search(out, seed, rest, args.no_progress, info)
         table = judge(out, seeds)
     table.to_csv(out / "seeds.csv", index=False)
+    figure(table, out / FIGURE)
     print(format_table(table))
-    print(f"wrote {out / 'seeds.csv'}", file=sys.stderr)
+    print(f"wrote {out / 'seeds.csv'} and {out / FIGURE}", file=sys.stderr)
     return 0
 
 
@@ -144,7 +149,10 @@ def judge(out: pathlib.Path, seeds: list[int]):
                    "force_rms_paper": p["force_rms"], "force_rms_tuned": t["force_rms"], "force_cut": cut,
                    "peak_paper": p["force_peak"], "peak_tuned": t["force_peak"],
                    "balance_paper": p["balance_rms"], "balance_tuned": t["balance_rms"],
-                   "falls_paper": int(p["falls"]), "falls_tuned": int(t["falls"]), "v_ratio_tuned": t["v_ratio"]}
+                   "falls_paper": int(p["falls"]), "falls_tuned": int(t["falls"]), "v_ratio_tuned": t["v_ratio"],
+                   # where neither set fell (an evaluation.csv from before the column: NaN)
+                   "upright": t.get("upright", float("nan")),
+                   "force_cut_upright": -t.get("burden_vs_paper_upright", float("nan"))}
             checks = {"force": cut >= FORCE_CUT[group], "peak": t["force_peak"] <= p["force_peak"],
                       "balance": t["balance_rms"] <= p["balance_rms"], "no_fall": int(t["falls"]) == 0}
             if group == "paper":
@@ -159,18 +167,55 @@ def format_table(df) -> str:
     """The seeds' table as text: forces in N, the saving, and each check (x where it misses)."""
     mark = lambda ok: "ok" if ok else "x"  # noqa: E731
     lines = [f"{'seed':>4} {'group':<9} {'n':>2} {'RMS paper':>9} {'tuned':>7} {'saving':>7} {'asked':>6} "
-             f"{'peak p/t':>13} {'balance p/t':>13} {'falls p/t':>9} {'V end/mv':>8}  checks"]
+             f"{'upright':>7} {'peak p/t':>13} {'balance p/t':>13} {'falls p/t':>9} {'V end/mv':>8}  checks"]
     for r in df.to_dict("records"):
         failed = [k[3:] for k in r if k.startswith("ok_") and r[k] is False]
         v = f"{r['v_ratio_tuned']:8.3f}" if r["group"] == "paper" else f"{'':8}"
         lines.append(
             f"{r['seed']:>4} {r['group']:<9} {r['scenarios']:>2} {r['force_rms_paper']:9.2f} {r['force_rms_tuned']:7.2f} "
-            f"{-100 * r['force_cut']:+6.0f}% {0.0 - 100 * FORCE_CUT[r['group']]:+5.0f}% "
+            f"{-100 * r['force_cut']:+6.0f}% {0.0 - 100 * FORCE_CUT[r['group']]:+5.0f}% {_percent(r['force_cut_upright']):>7} "
             f"{r['peak_paper']:6.1f}/{r['peak_tuned']:<6.1f} {r['balance_paper']:6.4f}/{r['balance_tuned']:<6.4f} "
             f"{r['falls_paper']:>4}/{r['falls_tuned']:<4} {v}  {mark(r['ok'])}{' (' + ', '.join(failed) + ')' if failed else ''}")
     met = sorted({r["seed"] for r in df.to_dict("records")} - {r["seed"] for r in df.to_dict("records") if not r["ok"]})
     lines.append(f"seeds meeting every check: {', '.join(map(str, met)) or 'none'} of {df['seed'].nunique()}")
     return "\n".join(lines)
+
+
+def _percent(cut: float) -> str:
+    """A saving as the table's change in percent ('-45%'), '-' where it is not known (NaN)."""
+    return "-" if cut != cut else f"{-100 * cut:+.0f}%"
+
+
+def figure(df, path: pathlib.Path) -> pathlib.Path:
+    """DIR/seeds.png: one panel per group, each seed's RMS force saving against the working paper
+    gains (bars; hatched where the tuned gains fall in the group), its saving where neither set
+    fell (dots) and the saving asked (a dashed line)."""
+    import numpy as np
+
+    from twmm_jax import plots
+
+    plt = plots.plt
+    groups = [g for g in GROUPS if g in set(df["group"])]
+    fig, axes = plt.subplots(1, len(groups), figsize=(2.6 * len(groups), 3.4), sharey=True, squeeze=False)
+    for ax, group in zip(axes[0], groups):
+        g = df[df["group"] == group]
+        x = np.arange(len(g))
+        fell = g["falls_tuned"].to_numpy() > 0
+        ok = g["ok"].to_numpy()
+        bars = ax.bar(x, 100 * g["force_cut"].to_numpy(), color=np.where(ok, "tab:green", "tab:red"))
+        for bar, f in zip(bars, fell):
+            if f:
+                bar.set_hatch("//")
+        ax.plot(x, 100 * g["force_cut_upright"].to_numpy(), "ko", ms=4)
+        ax.axhline(100 * FORCE_CUT[group], ls="--", color="k", lw=1)
+        ax.axhline(0, color="0.6", lw=0.8)
+        ax.set_xticks(x, [str(s) for s in g["seed"]])
+        ax.set_xlabel("seed")
+        ax.set_title(f"{group} ({int(g['scenarios'].iloc[0])})")
+    axes[0][0].set_ylabel("RMS human force saving, %")
+    fig.suptitle("each seed against the working paper gains: bars all scenarios (red: a check missed, hatched: "
+                 "the tuned gains fall), dots where neither fell, dashed the saving asked", fontsize=8)
+    return plots.save(fig, path)
 
 
 if __name__ == "__main__":
