@@ -85,6 +85,13 @@ def test_the_key_holds_the_code_and_the_arguments():
     assert len(X.code_digest()) == 64
 
 
+def test_the_models_digest_tells_the_variants_apart(robot):
+    from twmm_jax import robot as rb
+
+    assert X.model_digest(robot.mj_model) == X.model_digest(rb.load().mj_model)  # a loaded model: the same bytes
+    assert X.model_digest(robot.mj_model) != X.model_digest(rb.load(variant="ideal").mj_model)
+
+
 def test_the_controllers_step_exported_equals_jits(robot, tmp_path):
     """The project's own program, float64: exported and jitted agree to round-off (XLA fuses the
     exported module on its own, so not bit for bit)."""

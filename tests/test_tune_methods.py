@@ -73,3 +73,25 @@ def test_on_mjx_the_best_candidates_windows_start_where_the_generations_rollouts
     np.testing.assert_allclose(shared.grad, own.grad, rtol=1e-9, atol=1e-12)
     assert float(np.linalg.norm(shared.grad)) == pytest.approx(gnorm[best], rel=1e-12)  # the step advance took
     assert np.abs(np.asarray(new["es"].ask()) - shared.z).max(axis=1).min() < 1e-12
+
+
+def test_the_windows_programs_are_kept_by_what_they_close_over(tuner_problem, robot):
+    """windows_identity keys the windowed gradient's programs on disk (twmm_jax.exported): a run of
+    another seed, budget or time limit reads the same ones; other weights, controller or bounds
+    are other programs."""
+    cfg = tuner_config(method="hybrid", window=0.1)
+    same = M.windows_identity(cfg, tuner_problem, robot, SHORT_STEPS, 10)
+    for key, value in (("seed", 7), ("budget", 9999), ("time_limit", 60.0), ("popsize", 24)):
+        other = tuner_config(method="hybrid", window=0.1, **{key: value})
+        assert M.windows_identity(other, tuner_problem, robot, SHORT_STEPS, 10) == same, key
+    heavier = tuner_config(method="hybrid", window=0.1)
+    heavier["weights"] = {**heavier["weights"], "peak": 3.0}
+    assert M.windows_identity(heavier, tuner_problem, robot, SHORT_STEPS, 10) != same
+    softer = tuner_config(method="hybrid", window=0.1)
+    softer["controller"] = {**softer["controller"], "turn_limit": "inf"}
+    assert M.windows_identity(softer, tuner_problem, robot, SHORT_STEPS, 10) != same
+    narrower = tuner_problem._replace(high=np.asarray(tuner_problem.high) * 0.5)
+    assert M.windows_identity(cfg, narrower, robot, SHORT_STEPS, 10) != same
+    assert M.windows_identity(cfg, tuner_problem, robot, SHORT_STEPS, 20) != same
+    from twmm_jax import robot as rb
+    assert M.windows_identity(cfg, tuner_problem, rb.load(variant="ideal"), SHORT_STEPS, 10) != same

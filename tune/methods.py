@@ -174,6 +174,18 @@ class WindowedGradient(NamedTuple):
     take: Callable  # (starts, i) -> candidate i's starts, for `at`
 
 
+def windows_identity(cfg: dict[str, Any], problem: Problem, robot, n_steps: int, rows: int) -> dict[str, Any]:
+    """What windowed_gradient's programs close over, for their traced programs kept on disk
+    (twmm_jax.exported): the robot's model, the loss's weights, the controller's design, the tuned
+    names and their bounds (the transform), the bucket's steps and the window's rows. Not the rest
+    of the configuration: a run of another seed, budget or time limit reads the same programs."""
+    from twmm_jax import exported as X
+
+    return {"model": X.model_digest(robot.mj_model), "weights": cfg["weights"], "controller": cfg["controller"],
+            "names": list(problem.names), "low": np.asarray(problem.low, float).tolist(),
+            "high": np.asarray(problem.high, float).tolist(), "n_steps": n_steps, "rows": rows}
+
+
 def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> WindowedGradient:
     """The windowed gradient (twmm_jax.windows) of the problem's loss over its training set in
     windows of tune.window s, on MJX, each length bucket's scenarios in one jitted program; the
@@ -196,8 +208,7 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> Wind
     for idx, n_steps in problem.buckets:
         win = W.make(robot, n_steps, min(rows * sim.DECIMATION, n_steps), problem.names,
                      weights=cost.LossWeights(**cfg["weights"]), design=ctl.Design(**cfg["controller"]), transform=transform)
-        # the closures' configuration, for their traced programs kept on disk (twmm_jax.exported)
-        built = {"cfg": cfg, "n_steps": n_steps, "rows": rows, "names": list(problem.names)}
+        built = windows_identity(cfg, problem, robot, n_steps, rows)
         keep = lambda fn, name: X.jit(fn, name, built, precision.exported_dir())  # noqa: E731
         many = keep(jax.vmap(win.evaluate, in_axes=(0, None, None, None)), "windows_generation")
         parts.append((np.asarray(idx), keep(win.forward, "windows_forward"), keep(win.gradient, "windows_gradient"), many))
@@ -338,5 +349,5 @@ def rows(method: str, iteration: int, problem: Problem, z, loss, aux, gnorm, fin
     return out
 
 
-__all__ = ["CMAES", "Gradient", "Hybrid", "METHODS", "Random", "WindowedGradient", "WindowedStep", "forward_recipe", "windowed_gradient", "iterations_for", "make_optimizer",
+__all__ = ["CMAES", "Gradient", "Hybrid", "METHODS", "Random", "WindowedGradient", "WindowedStep", "forward_recipe", "windowed_gradient", "windows_identity", "iterations_for", "make_optimizer",
            "population_size", "rows"]

@@ -154,7 +154,8 @@ def make_evaluate_batch(
         batched = jax.vmap(lambda p, scs, refs: jax.vmap(lambda sc, ref: one(p, sc, None, ref))(scs, refs),
                            in_axes=(0, None, None))
         fn = exported.jit(batched, "evaluate_batch", {"n_steps": n_steps, "decimation": decimation, "engine": engine,
-                                                      "weights": weights._asdict(), "design": design._asdict()},
+                                                      "weights": weights._asdict(), "design": design._asdict(),
+                                                      "model": exported.model_digest(robot.mj_model)},
                           precision.exported_dir() if isinstance(engine, str) else None)
         return lambda params, scenarios, reference=None: fn(params, scenarios, reference)
     from twmm_jax import c_loop

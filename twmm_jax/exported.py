@@ -48,6 +48,17 @@ def code_digest() -> str:
     return h.hexdigest()
 
 
+def model_digest(model) -> str:
+    """SHA-256 of a loaded mujoco.MjModel as MuJoCo saves it (its binary MJB): a program that closes
+    over a robot is another program for another variant (robot.load(variant=...)) or edited model."""
+    import mujoco
+    import numpy as np
+
+    buf = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buf)
+    return hashlib.sha256(buf.tobytes()).hexdigest()
+
+
 def _versions() -> dict[str, str]:
     import jaxlib
     import mujoco
@@ -163,4 +174,4 @@ def _load_or_export(fn: Callable, name: str, args: tuple, path: pathlib.Path):
     return jax.jit(exported.call), out_tree
 
 
-__all__ = ["PACKAGES", "SUFFIX", "code_digest", "export", "jit", "key_of", "read", "write"]
+__all__ = ["PACKAGES", "SUFFIX", "code_digest", "export", "jit", "key_of", "model_digest", "read", "write"]
