@@ -78,7 +78,9 @@ def test_on_mjx_the_best_candidates_windows_start_where_the_generations_rollouts
 def test_the_windows_programs_are_kept_by_what_they_close_over(tuner_problem, robot):
     """windows_identity keys the windowed gradient's programs on disk (twmm_jax.exported): a run of
     another seed, budget or time limit reads the same ones; other weights, controller or bounds
-    are other programs."""
+    are other programs, and so is another robot variant's."""
+    from twmm_jax import robot as rb
+
     cfg = tuner_config(method="hybrid", window=0.1)
     same = M.windows_identity(cfg, tuner_problem, robot, SHORT_STEPS, 10)
     for key, value in (("seed", 7), ("budget", 9999), ("time_limit", 60.0), ("popsize", 24)):
@@ -93,5 +95,4 @@ def test_the_windows_programs_are_kept_by_what_they_close_over(tuner_problem, ro
     narrower = tuner_problem._replace(high=np.asarray(tuner_problem.high) * 0.5)
     assert M.windows_identity(cfg, narrower, robot, SHORT_STEPS, 10) != same
     assert M.windows_identity(cfg, tuner_problem, robot, SHORT_STEPS, 20) != same
-    from twmm_jax import robot as rb
     assert M.windows_identity(cfg, tuner_problem, rb.load(variant="ideal"), SHORT_STEPS, 10) != same
