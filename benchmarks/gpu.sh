@@ -52,20 +52,21 @@ case "$1" in
     run 50 python3 -m sweeps summarize /tmp/sweep10k
     cp /tmp/sweep10k/_summary/pareto.png "$OUT/" 2>>"$log"; to_parquet /tmp/sweep10k "$OUT/sweep10k.parquet" ;;
   hybrid)  # the hybrid against CMA-ES alone on the GPU default's task over its first HYBRID_HORIZON s, at the
-    # same wall-clock: RUNS of method:seed in order, each searching for TIME_LIMIT s (tune.time_limit; the
-    # budget never binds), HYBRID_ARGS added to the hybrid's runs (e.g. "--optimizer sgd"). The compilation
+    # same wall-clock: RUNS of method:seed[:seconds] in order, each searching for its seconds or TIME_LIMIT s
+    # (tune.time_limit; the budget never binds; e.g. RUNS="cmaes:99:1 hybrid:0:150" warms CMA-ES's cache,
+    # then times the hybrid), HYBRID_ARGS added to the hybrid's runs (e.g. "--optimizer sgd"). The compilation
     # cache is $XLA_CACHE (a run with a warm cache compiles nothing: a warm-up run, e.g. RUNS=hybrid:99
     # TIME_LIMIT=1, fills it: cold on one H200 the hybrid's took over 430 s, so RUN_LIMIT=560 for it, and
     # CMA-ES's forward its own warm-up, RUNS=cmaes:99); run directories tarred into $OUT as each ends, the
-    # cache too with SAVE_CACHE=1
+    # cache too with SAVE_CACHE=1 (unpacked into .xla_cache here and carried, a fresh machine starts warm)
     export TWMM_JAX_CACHE=${XLA_CACHE:-$PWD/.xla_cache}
     mkdir -p /tmp/hybrid "$TWMM_JAX_CACHE"
     per_gen=$(python3 -c "from tune import config as C; print(C.GPU_POPSIZE * (1 + C.GPU_PARTNERS))" | tail -1)  # rollouts (mjx prints on import)
     for r in ${RUNS:-hybrid:0 cmaes:0 hybrid:1 cmaes:1 hybrid:2 cmaes:2}; do
-      m=${r%%:*}; s=${r##*:}; extra=""; [ "$m" = hybrid ] && extra=${HYBRID_ARGS:-}
+      IFS=: read -r m s t <<<"$r"; t=${t:-${TIME_LIMIT:-120}}; extra=""; [ "$m" = hybrid ] && extra=${HYBRID_ARGS:-}
       rm -rf "/tmp/hybrid/${m}_s$s"  # a run cut off by an earlier call's limit starts afresh (its clock with it)
       run "${RUN_LIMIT:-400}" python3 -m tune.optimize --out "/tmp/hybrid/${m}_s$s" --method "$m" --seed "$s" \
-        --horizon "${HYBRID_HORIZON:-10}" --budget $((1000 * per_gen)) --time-limit "${TIME_LIMIT:-120}" \
+        --horizon "${HYBRID_HORIZON:-10}" --budget $((1000 * per_gen)) --time-limit "$t" \
         --no-evaluate --no-progress --figure-horizon 1 $extra
       tar -czf "$OUT/hybrid_runs.tgz" -C /tmp/hybrid --exclude '*_s99' .
     done
