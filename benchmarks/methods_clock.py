@@ -6,7 +6,8 @@ For each run directory of `tune.optimize` (its history.parquet, else its checkpo
 iteration: the seconds since the run started (compilation included, as the history's elapsed_s),
 that iteration's own seconds, the best loss of the iteration (upright candidates), the best so far,
 and, for the hybrid, what its windowed gradient step did: the loss of the candidate it injected
-into the iteration (pycma puts it at index 1) beside the loss of the previous iteration's best it
+into the iteration (the best of them, with tune.step_multiples) (the history's `injected` column; in a history written before it, the first
+candidate, where pycma's `inject` puts it when it mirrors no samples: 6 candidates or more) beside the loss of the previous iteration's best it
 started from. Then, per run, the seconds it took to reach the others' final best loss.
 """
 from __future__ import annotations
@@ -17,7 +18,7 @@ import sys
 
 import numpy as np
 
-INJECTED = 1  # the index pycma gives a candidate injected with force=True (tests/test_tune_methods.py)
+INJECTED = 0  # where pycma's inject(force=True) puts a candidate in the next ask(), popsize >= 6 (tests/test_benchmarks.py)
 
 
 def history(run: pathlib.Path):
@@ -37,20 +38,29 @@ def history(run: pathlib.Path):
 def rows(run: pathlib.Path) -> list[dict]:
     """One row per iteration of one run (see the module's docstring)."""
     h = history(run)
-    out, best, prev_best = [], np.inf, None
+    out, best, prev_best, stepped = [], np.inf, None, False
     for it, g in h.groupby("iteration", sort=True):
         upright = g[g["finite"] & (g["fell"] < 0.5)]
         it_best = float(upright["loss"].min()) if len(upright) else np.inf
         best = min(best, it_best)
         method = str(g["method"].iloc[0])
-        injected = float(g.loc[g["start"] == INJECTED, "loss"].iloc[0]) if method == "hybrid" and it > 0 else np.nan
+        injected = injected_loss(g, stepped) if method == "hybrid" and it > 0 else np.nan
         out.append({"run": run.name, "method": method, "iteration": int(it), "elapsed_s": float(g["elapsed_s"].iloc[0]),
                     "iter_s": float(g["iter_s"].iloc[0]), "best": it_best, "best_so_far": best,
                     "injected": injected, "parent": prev_best if method == "hybrid" and it > 0 else np.nan,
                     "windows": int(g["windows"].sum()) if "windows" in g else 0,
                     "dropped": int(g["dropped"].sum()) if method == "hybrid" else 0})
         prev_best = it_best
+        refined = g[g["windows"] > 0] if "windows" in g else g.iloc[:0]
+        stepped = bool(len(refined) and np.isfinite(refined["grad_norm"]).all()) if "grad_norm" in g else True
     return out
+
+
+def injected_loss(g, stepped: bool = True) -> float:
+    """The loss of one iteration's injected candidate (nan where none was); `stepped`: for a history
+    without the column, whether the previous iteration's gradient had a finite norm (a step)."""
+    pick = g["injected"] > 0.5 if "injected" in g else (g["start"] == INJECTED) & stepped
+    return float(g.loc[pick, "loss"].min()) if pick.any() else float("nan")
 
 
 def time_to(rows_of_run: list[dict], target: float) -> float:

@@ -110,6 +110,21 @@ def test_windows_runs_at_a_tiny_size_and_its_whole_window_is_the_differences(tmp
     assert all(r["dropped"] == 0 and r["descent"] < 0 for r in rows)
 
 
+def test_without_mirrored_samples_pycma_asks_an_injected_candidate_first():
+    """methods_clock's reading of histories written before their `injected` column (the GPU
+    default's 256 candidates; pycma mirrors samples below 6, and the injected one goes elsewhere)."""
+    import cma
+
+    from benchmarks import methods_clock
+
+    es = cma.CMAEvolutionStrategy([0.0] * 5, 0.3, {"popsize": 8, "seed": 3, "verbose": -9})
+    z = np.asarray(es.ask())
+    es.tell(list(z), list((z ** 2).sum(axis=1)))
+    x = z[0] - 0.01
+    es.inject([x], force=True)
+    assert np.abs(np.asarray(es.ask())[methods_clock.INJECTED] - x).max() < 1e-12
+
+
 def test_methods_clock_reads_histories_and_times_each_runs_final_best(tmp_path, capsys):
     from benchmarks import methods_clock
 
@@ -122,21 +137,66 @@ def test_methods_clock_reads_histories_and_times_each_runs_final_best(tmp_path, 
             for start, loss in enumerate(ls):
                 rows.append({"method": method, "iteration": it, "start": start, "loss": loss, "finite": True,
                              "fell": 1.0 if loss > 50 else 0.0, "elapsed_s": elapsed, "iter_s": dt,
-                             "windows": 4 if method == "hybrid" and start == 0 else 0, "dropped": 0})
+                             "windows": 4 if method == "hybrid" and start == 0 else 0, "dropped": 0,
+                             **({"injected": float(it > 0 and start == 2)} if name == "hybrid_s0" else {})})
         pd.DataFrame(rows).to_parquet(run / "history.parquet")
         return run
 
+    old = methods_clock.rows(write("hybrid_s9", "hybrid", [[2.0, 3.0], [2.2, 1.9]], [10.0, 5.0]))
+    assert old[1]["injected"] == 2.2  # a history without the column: pycma's first candidate
     hybrid = write("hybrid_s0", "hybrid", [[2.0, 3.0, 99.0], [1.5, 2.5, 4.0]], [10.0, 5.0])
     cmaes = write("cmaes_s0", "cmaes", [[2.0, 3.0, 4.0], [1.8, 2.2, 2.4], [1.2, 9.0, 99.0]], [1.0, 1.0, 1.0])
     rows = methods_clock.rows(hybrid)
     assert [r["best_so_far"] for r in rows] == [2.0, 1.5]  # the fallen candidate (99) never counts
-    assert rows[1]["injected"] == 2.5 and rows[1]["parent"] == 2.0  # index 1 against the last best
+    assert rows[1]["injected"] == 4.0 and rows[1]["parent"] == 2.0  # the column's candidate against the last best
     assert methods_clock.time_to(methods_clock.rows(cmaes), 1.5) == 3.0
     assert np.isnan(methods_clock.time_to(rows, 1.2))
     assert methods_clock.main([str(hybrid), str(cmaes)]) == 0
     assert "hybrid_s0" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="not a run directory"):
         methods_clock.main([str(tmp_path / "missing")])
+
+
+def test_hybrid_line_rescores_the_runs_step_at_other_lengths(tmp_path, robot, capsys):
+    """benchmarks.hybrid_line on a hybrid history of the short task: the step it reads is the run's
+    (parent to injected, in the search's coordinates), and each fraction's loss is the C engine's
+    at that point of the line."""
+    from benchmarks import hybrid_line
+    from tests.conftest import tuner_config
+    from tune import optimize as OPT
+    from tune import problem as PR
+    from tune import transform as T
+
+    run = tmp_path / "hybrid_s0"
+    run.mkdir()
+    cfg = tuner_config(method="hybrid", popsize=2)
+    OPT._write_config(run, cfg)
+    problem = PR.build(cfg, robot)
+    z0 = np.asarray(problem.z0) + 0.05
+    step = 0.1 * np.random.default_rng(0).normal(size=z0.size)
+    theta = lambda z: dict(zip(problem.names, np.asarray(T.to_params(z, problem.low, problem.high))))  # noqa: E731
+    rows = [{"method": "hybrid", "iteration": it, "start": i, **theta(z), "loss": 1.0 + i, "windows": int(it == 0 and i == 0),
+             "injected": float(it == 1 and i == 1)} for it, pair in enumerate([(z0, z0 - 0.3), (z0 + 0.2, z0 + step)])
+            for i, z in enumerate(pair)]
+    pd.DataFrame(rows).to_parquet(run / "history.parquet")
+    (parent_it, zp, zi, *_), = hybrid_line.steps(run, problem)
+    assert parent_it == 1
+    np.testing.assert_allclose(zp, z0, atol=1e-9)
+    np.testing.assert_allclose(zi - zp, step, atol=1e-9)
+    out = tmp_path / "line.csv"
+    assert hybrid_line.main([str(run), "--fractions", "0,0.5", "--out", str(out)]) == 0
+    got = pd.read_csv(out)
+    want = np.asarray(problem.evaluate_batch(np.stack([z0, z0 + 0.5 * step]), problem.scenarios.scenarios,
+                                             problem.reference).loss)
+    np.testing.assert_allclose(got["loss"], want, rtol=1e-9)
+    assert "c=0.5" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--fractions"):
+        hybrid_line.main([str(run), "--fractions", "nan"])
+    line = pd.DataFrame(rows[:2] + [{**rows[2], "injected": 0.0}] + [{**rows[3], **theta(z0 + m * step), "injected": m, "start": 2 + k}
+                                                                      for k, m in enumerate([4.0, 2.0])])
+    line.to_parquet(run / "history.parquet")  # tune.step_multiples 2 and 4: the step is the move to either over its multiple
+    (_, zp, zi, *_), = hybrid_line.steps(run, problem)
+    np.testing.assert_allclose(zi - zp, step, atol=1e-9)
 
 
 @pytest.mark.slow

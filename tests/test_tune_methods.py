@@ -13,6 +13,40 @@ from tune import methods as M
 from tune import problem as PR
 
 
+def test_a_float32_gradient_past_float32s_norm_is_clipped_not_zeroed():
+    g = np.array([3e19, -4e19, 1e-3], np.float32)  # finite entries; float32's sum of squares overflows
+    assert not np.isfinite(np.linalg.norm(g)) and M.norm64(g) == pytest.approx(5e19, rel=1e-6)
+    c = M.clipped(g, 2.0)
+    assert M.norm64(c) == pytest.approx(2.0, rel=1e-12) and np.isfinite(np.asarray(c, np.float32)).all()
+    np.testing.assert_allclose(c[:2], [1.2, -1.6], rtol=1e-6)  # g's direction
+    small = np.array([0.3, -0.4])
+    np.testing.assert_array_equal(M.clipped(small, 1.0), small)  # within the norm: as it is
+
+
+def test_the_injected_candidate_is_marked_in_its_generation():
+    z = np.random.default_rng(0).normal(size=(5, 3))
+    np.testing.assert_array_equal(M.injected_among(z, z[3] + 1e-13), [0, 0, 0, 1, 0])
+    np.testing.assert_array_equal(M.injected_among(z, None), np.zeros(5))  # the first generation
+    np.testing.assert_array_equal(M.injected_among(z, z[3] + 1e-3), np.zeros(5))  # none of them
+    np.testing.assert_array_equal(M.injected_among(z, z[[4, 1]], [2.0, 0.5]), [0, 0.5, 0, 0, 2.0])  # their multiples
+
+
+def test_a_line_of_multiples_is_injected_and_asked_as_it_is():
+    """tune.step_multiples: the move z -> stepped at each multiple, every one a candidate of pycma's
+    next generation, each found and marked with its multiple."""
+    import cma
+
+    z, stepped, m = np.array([0.1, -0.2, 0.3]), np.array([0.0, 0.0, 0.5]), np.array([0.5, 1.0, 4.0])
+    line = M.along(z, stepped, m)
+    np.testing.assert_allclose(line, [[0.05, -0.1, 0.4], stepped, [-0.3, 0.6, 1.1]], rtol=0, atol=1e-15)
+    es = cma.CMAEvolutionStrategy([0.0] * 3, 0.3, {"popsize": 7, "seed": 2, "verbose": -9})
+    asked = np.asarray(es.ask())
+    es.tell(list(asked), list((asked ** 2).sum(axis=1)))
+    es.inject(list(line), force=True)
+    mark = M.injected_among(np.asarray(es.ask()), line, m)
+    assert sorted(mark[mark > 0]) == sorted(m) and np.sum(mark > 0) == 3
+
+
 @pytest.fixture(scope="module")
 def hybrid(tuner_problem):
     """The hybrid on the tuner's problem: 4 candidates a generation, windows of 0.1 s (4 of the
@@ -34,8 +68,9 @@ def test_the_best_candidate_steps_down_the_windowed_gradient_into_the_next_gener
     assert step.finite and step.windows == aux["windows"][best]
     np.testing.assert_allclose(step.z, z[best] - step.grad, rtol=0, atol=1e-12)  # SGD at rate 1
     assert float(np.linalg.norm(step.grad)) == pytest.approx(gnorm[best], rel=1e-12)
-    nearest = np.abs(np.asarray(new["es"].ask()) - step.z).max(axis=1).min()
-    assert nearest < 1e-12  # injected: one of the next generation's candidates
+    nxt = np.asarray(new["es"].ask())
+    mark = M.injected_among(nxt, new["injected"])  # the history's `injected` column
+    assert mark.sum() == 1 and np.abs(nxt[int(np.argmax(mark))] - step.z).max() < 1e-12  # one of the next candidates
     pickle.loads(pickle.dumps(new))  # the state checkpoints
 
 

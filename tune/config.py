@@ -27,6 +27,7 @@ compilation (every mistake a one-line ValueError naming the key or value).
     streams = 1                  # cmaes / random on a CPU: processes a generation's rollouts run in at once
     window = 1.0                 # hybrid: s of each window of the windowed gradient (twmm_jax.windows)
     refine_steps = 1             # hybrid: optimiser steps along it on each generation's best candidate
+    step_multiples = [1.0]       # hybrid: the candidates it injects, at these multiples of the steps' move (a line)
     time_limit = 0.0             # s of search (the history's elapsed_s): the run ends after the iteration that passes it; 0: none
 
     [bounds]                     # per tuned parameter, [low, high] (default: DEFAULT_BOUNDS)
@@ -91,7 +92,7 @@ TUNE_DEFAULTS: dict[str, Any] = {
     "learning_rate": 0.05, "schedule": "cosine", "clip_norm": 1.0, "iterations": 40, "starts": 8,
     "start_spread": 0.3, "seed": 0, "horizon": 0.0, "figure_horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0, "popsize": 0,
     "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
-    "deterministic": False, "streams": 1, "window": 1.0, "refine_steps": 1,
+    "deterministic": False, "streams": 1, "window": 1.0, "refine_steps": 1, "step_multiples": [1.0],
     "time_limit": 0.0, "covariance": "full",
 }
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
@@ -246,6 +247,16 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
                          f"the gradient method runs one process: leave it 1")
     if t["popsize"] == 1 and t["method"] in ("cmaes", "hybrid"):
         raise ValueError(f"tune.popsize must be at least 2 for {t['method']} (it ranks candidates), got 1")
+    m = t["step_multiples"]
+    if isinstance(m, (int, float)) and not isinstance(m, bool):
+        m = [m]
+    if (not isinstance(m, (list, tuple)) or not m or len(set(m)) != len(m)
+            or any(not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0 for v in m)):
+        raise ValueError(f"tune.step_multiples must be distinct positive numbers (1: the step itself), got {t['step_multiples']!r}")
+    if t["method"] == "hybrid" and t["popsize"] and len(m) >= t["popsize"]:
+        raise ValueError(f"tune.step_multiples injects {len(m)} candidates into generations of tune.popsize = "
+                         f"{t['popsize']}: give fewer multiples than candidates")
+    t["step_multiples"] = [float(v) for v in m]
     names = t["params"]
     if isinstance(names, str):
         names = [n for n in names.split(",") if n]

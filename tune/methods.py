@@ -252,8 +252,10 @@ class Hybrid(CMAES):
     """CMA-ES whose every generation also sends its best candidate down the windowed gradient:
     `refine_steps` steps of the configured optax optimiser (from a fresh state, the learning rate
     constant, global-norm clipped) along twmm_jax.windows' gradient of the training set in windows
-    of `tune.window` s, and injects the result into the next generation (pycma's `inject`), where
-    CMA-ES evaluates and ranks it with the others. The first step's windows start from the states
+    of `tune.window` s (its norm taken in float64), and injects the result into the next generation
+    (pycma's `inject`), where CMA-ES evaluates and ranks it with the others; with
+    `tune.step_multiples`, the candidates along that move at each multiple of it (a line search the
+    next generation's rollouts run). The history's `injected` column holds each one's multiple. The first step's windows start from the states
     the generation's own rollouts reached, where the generation runs on MJX in one process
     (tune.engine mjx, one stream, one device: the forward records every candidate's window starts,
     WindowedGradient.generation); elsewhere, and for later steps, from a forward of the candidate's
@@ -267,7 +269,11 @@ class Hybrid(CMAES):
             raise ValueError("the hybrid method needs the run's configuration (cfg=) for its windowed gradient")
         super().__init__(problem, t, sharding, cfg)
         self.windowed = windowed_gradient(problem, cfg)
-        self.opt = optax.chain(optax.clip_by_global_norm(t["clip_norm"]), getattr(optax, t["optimizer"])(t["learning_rate"]))
+        self.opt = getattr(optax, t["optimizer"])(t["learning_rate"])  # after clipped(): its norm in float64
+        self.multiples = np.asarray(t["step_multiples"], float)
+        if len(self.multiples) >= self.lam:
+            raise ValueError(f"tune.step_multiples injects {len(self.multiples)} candidates into generations of "
+                             f"{self.lam}: give fewer multiples than candidates")
         self.shares_forward = problem.engine == "mjx" and self.streams == 1 and sharding is None
         self.starts = None  # the last generation's window starts (shares_forward)
 
@@ -292,25 +298,63 @@ class Hybrid(CMAES):
                 found = found or (loss, grad, False, windows, dropped)
                 break
             found = (loss, grad, True, windows, dropped)
-            updates, opt_state = self.opt.update(jnp.asarray(grad, zj.dtype), opt_state, zj)
+            updates, opt_state = self.opt.update(jnp.asarray(clipped(grad, self.t["clip_norm"]), zj.dtype), opt_state, zj)
             zj = optax.apply_updates(zj, updates)
         return WindowedStep(np.asarray(zj), *found)
 
     def advance(self, state: dict[str, Any]):
         es = state["es"]
         z = np.asarray(es.ask())
+        injected = injected_among(z, state.get("injected"), state.get("multiples"))
         loss, aux, gnorm, finite = self.evaluate(z)
         es.tell(list(z), [float(v) if np.isfinite(v) else 1e30 for v in loss])
-        aux = {**aux, "dropped": np.array(aux["dropped"]), "windows": np.zeros(len(z), np.int32)}
+        aux = {**aux, "dropped": np.array(aux["dropped"]), "windows": np.zeros(len(z), np.int32), "injected": injected}
         gnorm = np.array(gnorm)
+        nxt = None
         if np.isfinite(loss).any():
             best = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
             step = self.refine(z[best], self.windowed.take(self.starts, best) if self.starts is not None else None)
-            gnorm[best] = float(np.linalg.norm(step.grad)) if step.finite else np.inf
+            gnorm[best] = norm64(step.grad) if step.finite else np.inf
             aux["windows"][best], aux["dropped"][best] = step.windows, step.dropped
             if step.finite:
-                es.inject([step.z], force=True)  # one of the next generation's candidates, as it is
-        return {"es": es}, z, loss, aux, gnorm, finite
+                nxt = along(z[best], step.z, self.multiples)
+                es.inject(list(nxt), force=True)  # candidates of the next generation, as they are
+        return {"es": es, "injected": nxt, "multiples": self.multiples}, z, loss, aux, gnorm, finite
+
+
+def along(z: np.ndarray, stepped: np.ndarray, multiples: np.ndarray) -> np.ndarray:
+    """(len(multiples), d): z moved by each multiple of the move to `stepped` (1: stepped itself)."""
+    z, stepped = np.asarray(z, float), np.asarray(stepped, float)
+    return z + np.asarray(multiples, float)[:, None] * (stepped - z)
+
+
+def norm64(g: np.ndarray) -> float:
+    """g's Euclidean norm in float64: a float32 gradient of finite entries can have a norm float32
+    cannot hold (entries past 1e19), which optax's clipping in float32 turned into a zero step."""
+    return float(np.linalg.norm(np.asarray(g, np.float64)))
+
+
+def clipped(g: np.ndarray, max_norm: float) -> np.ndarray:
+    """g scaled to max_norm where its norm (norm64) is larger: optax.clip_by_global_norm's rule."""
+    g64 = np.asarray(g, np.float64)
+    n = norm64(g64)
+    return g64 if n <= max_norm else g64 * (max_norm / n)
+
+
+def injected_among(z: np.ndarray, injected, multiples=None) -> np.ndarray:
+    """(len(z),) the step's multiple at each candidate of the generation z that the previous
+    generation injected (`injected`: (k, d) or (d,), `multiples` beside it, 1 each if None), 0.0
+    elsewhere (everywhere where none was injected)."""
+    mark = np.zeros(len(z))
+    if injected is None:
+        return mark
+    injected = np.atleast_2d(np.asarray(injected, float))
+    multiples = np.ones(len(injected)) if multiples is None else np.asarray(multiples, float)
+    for x, m in zip(injected, multiples):
+        i = int(np.argmin(np.abs(z - x).max(axis=1)))
+        if np.abs(z[i] - x).max() <= 1e-9 * max(1.0, float(np.abs(x).max())):
+            mark[i] = m
+    return mark
 
 
 class Random(_BlackBox):
@@ -349,5 +393,5 @@ def rows(method: str, iteration: int, problem: Problem, z, loss, aux, gnorm, fin
     return out
 
 
-__all__ = ["CMAES", "Gradient", "Hybrid", "METHODS", "Random", "WindowedGradient", "WindowedStep", "forward_recipe", "windowed_gradient", "windows_identity", "iterations_for", "make_optimizer",
-           "population_size", "rows"]
+__all__ = ["CMAES", "Gradient", "Hybrid", "METHODS", "Random", "WindowedGradient", "WindowedStep", "along", "clipped", "forward_recipe", "injected_among",
+           "iterations_for", "make_optimizer", "norm64", "population_size", "rows", "windowed_gradient", "windows_identity"]
