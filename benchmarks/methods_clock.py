@@ -6,9 +6,9 @@ For each run directory of `tune.optimize` (its history.parquet, else its checkpo
 iteration: the seconds since the run started (compilation included, as the history's elapsed_s),
 that iteration's own seconds, the best loss of the iteration (upright candidates), the best so far,
 and, for the hybrid, what its windowed gradient step did: the loss of the candidate it injected
-into the iteration (the best of them, with tune.step_multiples) (the history's `injected` column; in a history written before it, the first
-candidate, where pycma's `inject` puts it when it mirrors no samples: 6 candidates or more) beside the loss of the previous iteration's best it
-started from. Then, per run, the seconds it took to reach the others' final best loss.
+into the iteration (the best of them with tune.step_multiples; the history's `injected` column, or
+in a history written before it the first candidate, where pycma's `inject` puts it when it mirrors
+no samples: 6 candidates or more) beside the loss of the previous iteration's best it started from. Then, per run, the seconds it took to reach the others' final best loss.
 """
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def rows(run: pathlib.Path) -> list[dict]:
 def injected_loss(g, stepped: bool = True) -> float:
     """The loss of one iteration's injected candidate (nan where none was); `stepped`: for a history
     without the column, whether the previous iteration's gradient had a finite norm (a step)."""
-    pick = g["injected"] > 0.5 if "injected" in g else (g["start"] == INJECTED) & stepped
+    pick = g["injected"] > 0 if "injected" in g else (g["start"] == INJECTED) & stepped
     return float(g.loc[pick, "loss"].min()) if pick.any() else float("nan")
 
 

@@ -255,11 +255,11 @@ class Hybrid(CMAES):
     of `tune.window` s (its norm taken in float64), and injects the result into the next generation
     (pycma's `inject`), where CMA-ES evaluates and ranks it with the others; with
     `tune.step_multiples`, the candidates along that move at each multiple of it (a line search the
-    next generation's rollouts run). The history's `injected` column holds each one's multiple. The first step's windows start from the states
-    the generation's own rollouts reached, where the generation runs on MJX in one process
-    (tune.engine mjx, one stream, one device: the forward records every candidate's window starts,
-    WindowedGradient.generation); elsewhere, and for later steps, from a forward of the candidate's
-    own (MJX). The gradient's cost is not in the rollout budget: compare it with CMA-ES alone at
+    next generation's rollouts run; the history's `injected` column holds each one's multiple).
+    The first step's windows start from the states the generation's own rollouts reached, where
+    the generation runs on MJX in one process (tune.engine mjx, one stream, one device: the forward
+    records every candidate's window starts, WindowedGradient.generation); elsewhere, and for later
+    steps, from a forward of the candidate's own (MJX). The gradient's cost is not in the rollout budget: compare it with CMA-ES alone at
     the same wall-clock (the history's elapsed_s)."""
 
     name = "hybrid"
