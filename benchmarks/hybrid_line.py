@@ -59,7 +59,6 @@ def main(argv=None) -> int:
     from twmm_jax import precision as PREC
 
     PREC.set_precision(args.precision)
-    import jax
     import pandas as pd
 
     from tune import evaluate as EV
@@ -72,25 +71,38 @@ def main(argv=None) -> int:
             raise SystemExit(f"hybrid_line: {run} is not a run directory")
         cfg = EV.load_config(run)
         cfg["tune"]["engine"] = args.engine
-        problem = PR.build(cfg, rb.load())
-        for it, zp, zi, lp, li in steps(run, problem):
-            d = zi - zp
-            if not np.any(d):
-                print(f"{run.name} {it}: a step of zero length", file=sys.stderr, flush=True)
-                continue
-            zs = np.stack([zp + c * d for c in fr])
-            ev = jax.device_get(problem.evaluate_batch(zs, problem.scenarios.scenarios, problem.reference))
-            for c, loss, fell in zip(fr, np.asarray(ev.loss), np.asarray(ev.metrics.fell)):
-                rows.append({"run": run.name, "iteration": it, "step_norm": float(np.linalg.norm(d)), "fraction": c,
-                             "loss": float(loss), "fell": float(fell), "run_parent": lp, "run_injected": li})
-            print(f"{run.name} {it}", file=sys.stderr, flush=True)
+        rows += rescore(run, PR.build(cfg, rb.load()), fr)
     df = pd.DataFrame(rows)
     if args.out:
         df.to_csv(args.out, index=False)
+    print(format_table(df))
+    return 0
+
+
+def rescore(run: pathlib.Path, problem, fractions: list[float]) -> list[dict]:
+    """One row per (step of the run, fraction): the problem's loss at z_parent + c d (steps)."""
+    import jax
+
+    rows = []
+    for it, zp, zi, lp, li in steps(run, problem):
+        d = zi - zp
+        if not np.any(d):
+            print(f"{run.name} {it}: a step of zero length", file=sys.stderr, flush=True)
+            continue
+        zs = np.stack([zp + c * d for c in fractions])
+        ev = jax.device_get(problem.evaluate_batch(zs, problem.scenarios.scenarios, problem.reference))
+        for c, loss, fell in zip(fractions, np.asarray(ev.loss), np.asarray(ev.metrics.fell)):
+            rows.append({"run": run.name, "iteration": it, "step_norm": float(np.linalg.norm(d)), "fraction": c,
+                         "loss": float(loss), "fell": float(fell), "run_parent": lp, "run_injected": li})
+        print(f"{run.name} {it}", file=sys.stderr, flush=True)
+    return rows
+
+
+def format_table(df) -> str:
+    """rescore's rows, one line per step, a column per fraction."""
     table = df.pivot_table(index=["run", "iteration", "step_norm", "run_parent", "run_injected"], columns="fraction", values="loss")
     table.columns = [f"c={c:g}" for c in table.columns]
-    print(table.reset_index().to_string(index=False, float_format=lambda v: f"{v:.4f}"))
-    return 0
+    return table.reset_index().to_string(index=False, float_format=lambda v: f"{v:.4f}")
 
 
 if __name__ == "__main__":

@@ -157,7 +157,7 @@ def test_methods_clock_reads_histories_and_times_each_runs_final_best(tmp_path, 
         methods_clock.main([str(tmp_path / "missing")])
 
 
-def test_hybrid_line_rescores_the_runs_step_at_other_lengths(tmp_path, robot, capsys):
+def test_hybrid_line_rescores_the_runs_step_at_other_lengths(tmp_path, robot):
     """benchmarks.hybrid_line on a hybrid history of the short task: the step it reads is the run's
     (parent to injected, in the search's coordinates), and each fraction's loss is the C engine's
     at that point of the line."""
@@ -183,15 +183,15 @@ def test_hybrid_line_rescores_the_runs_step_at_other_lengths(tmp_path, robot, ca
     assert parent_it == 1
     np.testing.assert_allclose(zp, z0, atol=1e-9)
     np.testing.assert_allclose(zi - zp, step, atol=1e-9)
-    out = tmp_path / "line.csv"
-    assert hybrid_line.main([str(run), "--fractions", "0,0.5", "--out", str(out)]) == 0
-    got = pd.read_csv(out)
+    got = pd.DataFrame(hybrid_line.rescore(run, problem, [0.0, 0.5]))  # what main prints and writes, per run
     want = np.asarray(problem.evaluate_batch(np.stack([z0, z0 + 0.5 * step]), problem.scenarios.scenarios,
                                              problem.reference).loss)
     np.testing.assert_allclose(got["loss"], want, rtol=1e-9)
-    assert "c=0.5" in capsys.readouterr().out
+    assert "c=0.5" in hybrid_line.format_table(got)
     with pytest.raises(SystemExit, match="--fractions"):
         hybrid_line.main([str(run), "--fractions", "nan"])
+    with pytest.raises(SystemExit, match="not a run directory"):
+        hybrid_line.main([str(tmp_path / "missing")])
     line = pd.DataFrame(rows[:2] + [{**rows[2], "injected": 0.0}] + [{**rows[3], **theta(z0 + m * step), "injected": m, "start": 2 + k}
                                                                       for k, m in enumerate([4.0, 2.0])])
     line.to_parquet(run / "history.parquet")  # tune.step_multiples 2 and 4: the step is the move to either over its multiple
