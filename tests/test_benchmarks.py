@@ -231,3 +231,29 @@ def test_trace_cost_counts_the_equations_of_nested_bodies():
     cond = lambda x: jax.lax.cond(x > 0, lambda y: y * 3.0, lambda y: -y, x)  # noqa: E731
     assert count_eqns(jax.make_jaxpr(scan)(1.0).jaxpr) == 4
     assert count_eqns(jax.make_jaxpr(cond)(1.0).jaxpr) == 5
+
+
+def test_window_outliers_reduces_saved_windows_as_the_hybrid_does():
+    """benchmarks.window_outliers.reduced on hand-made windows of two buckets: factor 0 is the mean over
+    the scenarios with a kept window of their kept windows' sums (a fallen window and the one before
+    it left out), and a factor below one window's ratio to its bucket's median drops that window
+    alone and counts it."""
+    from benchmarks import window_outliers as WO
+
+    rng = np.random.default_rng(0)
+    g0 = rng.normal(size=(2, 3, 4))  # bucket 0: 2 scenarios x 3 windows x 4 parameters
+    g0[1, 2] *= 1e6  # scenario 1's last window explodes
+    g1 = rng.normal(size=(1, 3, 4))
+    fallen0 = np.zeros((2, 3, 5), bool)  # (scenarios, windows, rows of a window)
+    fallen1 = np.zeros((1, 3, 5), bool)
+    fallen1[0, 2, 3] = True  # bucket 1's scenario falls in its last window: that and the one before go
+    data = {"buckets": 2, "it0_b0_grads": g0, "it0_b0_fallen": fallen0, "it0_b1_grads": g1, "it0_b1_fallen": fallen1}
+    rows = lambda b, fallen: (15, 5)  # noqa: E731  # 15 rows a scenario, a fall's onset 5 rows
+    got, windows, dropped, exploded = WO.reduced(data, 0, 0.0, rows)
+    want = (g0[0].sum(0) + g0[1].sum(0) + g1[0, 0]) / 3
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert (windows, dropped, exploded) == (9, 2, 0)
+    got, windows, dropped, exploded = WO.reduced(data, 0, 1e3, rows)
+    want = (g0[0].sum(0) + g0[1, :2].sum(0) + g1[0, 0]) / 3
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert (windows, dropped, exploded) == (9, 3, 1)

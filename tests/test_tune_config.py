@@ -109,6 +109,7 @@ def test_file_then_flags_override(tmp_path):
     (["--method", "hybrid", "--step-multiples", "1,1"], "tune.step_multiples must be distinct positive numbers"),
     (["--method", "hybrid", "--step-multiples", "1,x"], "tune.step_multiples must be distinct positive numbers"),
     (["--method", "hybrid", "--popsize", "3", "--step-multiples", "1,2,4"], "injects 3 candidates into generations of tune.popsize = 3"),
+    (["--method", "hybrid", "--window-outlier", "-5"], "tune.window_outlier must be a non-negative number"),
     (["--streams", "0"], "tune.streams must be a positive integer"),
     (["--time-limit", "-5"], "tune.time_limit must be a non-negative number, got -5.0"),
     (["--time-limit", "inf"], "tune.time_limit must be a non-negative number, got inf"),

@@ -79,8 +79,8 @@ def test_one_window_as_long_as_the_task_is_the_tuners_gradient(tuner_problem, tu
     cfg = tuner_config(method="hybrid", popsize=4, window=SHORT_STEPS / 1000, refine_steps=1)
     whole = M.windowed_gradient(tuner_problem, cfg)
     z = np.asarray(tuner_problem.z0) + 0.05 * np.random.default_rng(0).normal(size=tuner_problem.z0.size)
-    loss, grad, finite, windows, dropped = whole.at(z)
-    assert finite and windows == tuner_problem.scenarios.size and dropped == 0
+    loss, grad, finite, windows, dropped, exploded = whole.at(z)
+    assert finite and windows == tuner_problem.scenarios.size and dropped == 0 and exploded == 0
     z_new, _, want_loss, *_ = tuner_step(np.repeat(z[None], GRAD_BATCH, axis=0))
     np.testing.assert_allclose(grad, z - np.asarray(z_new)[0], rtol=1e-7, atol=1e-10)  # SGD at rate 1: the gradient
     assert loss == pytest.approx(float(np.asarray(want_loss)[0]), rel=1e-9)

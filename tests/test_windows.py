@@ -37,6 +37,8 @@ def test_bad_window_lengths_are_refused(robot):
         W.make(robot, 90, 30, ("wheel_kq",))
     with pytest.raises(ValueError, match="fall_onset"):
         W.make(robot, 90, 30, ("wheel_kp",), fall_onset=-1.0)
+    with pytest.raises(ValueError, match="outlier"):
+        W.make(robot, 90, 30, ("wheel_kp",), outlier=-1.0)
 
 
 def test_each_window_starts_where_the_whole_tasks_rollout_is(robot, tuner_problem, c_rollout):
@@ -155,6 +157,48 @@ def test_windowed_gradient_equals_the_sequential_one(robot, tiny_windows, window
     np.testing.assert_allclose(float(got.loss), float(want.loss), rtol=1e-12)
     assert np.all(np.asarray(want.grad) != 0)
     np.testing.assert_allclose(np.asarray(got.grad), np.asarray(want.grad), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_an_exploded_window_is_dropped_and_counted(robot, tiny_windows):
+    """reduce() of per_window's windows is gradient()'s Gradient; with an outlier factor between the
+    largest window norm's ratio to the median and the next one's, that window alone is dropped,
+    counted as exploded, and the gradient is the mean over the scenarios of the other kept
+    windows' sums (by hand from per_window's gradients)."""
+    base = P.as_arrays(P.PAPER)
+    scenarios = tuner_set().scenarios
+    win = W.make(robot, N_STEPS, WINDOW, NAMES)
+    forward, _, _ = tiny_windows[WINDOW]
+    theta = G.values_of(base, NAMES)
+    evs, grads, fallen = jax.jit(win.per_window)(theta, base, scenarios, forward(theta, base, scenarios))
+    whole = _tiny_gradient(tiny_windows, WINDOW, base, scenarios)
+    plain = win.reduce(evs, grads, fallen)
+    scale = float(np.max(np.abs(np.asarray(whole.grad))))  # components 1e7 times smaller differ at round-off
+    np.testing.assert_allclose(np.asarray(plain.grad), np.asarray(whole.grad), rtol=1e-9, atol=1e-12 * scale)
+    assert int(plain.exploded) == 0 and int(plain.dropped) == 0
+    g = np.asarray(grads)  # (scenarios, windows, n)
+    norms = np.linalg.norm(g, axis=2)
+    ratios = np.sort((norms / np.median(norms)).ravel())
+    assert ratios[-1] > ratios[-2] > 1  # a largest window to drop
+    factor = float(np.sqrt(ratios[-1] * ratios[-2]))
+    got = win.reduce(evs, grads, fallen, factor)
+    wild = norms == norms.max()
+    assert int(got.exploded) == 1 and int(got.dropped) == 1 and np.asarray(got.window_kept).tolist() == (~wild).tolist()
+    want = np.mean(np.sum(np.where(wild[..., None], 0.0, g), axis=1), axis=0)
+    np.testing.assert_allclose(np.asarray(got.grad), want, rtol=1e-9, atol=1e-12 * scale)
+
+
+def test_outlying_windows_are_judged_by_the_kept_windows_median():
+    """outlying on hand-made norms: the median is the kept windows' (here 2.5), a window past factor
+    times it is an outlier, a window not kept never is, and with two kept windows or a factor of 0
+    none is."""
+    norms = jnp.array([[1.0, 2.0, 3.0], [1e6, 2.5, 1e9]])
+    kept = jnp.array([[True, True, True], [True, True, False]])
+    assert W.outlying(norms, kept, 100.0).tolist() == [[False, False, False], [True, False, False]]
+    assert W.outlying(norms, kept, 1.1).tolist() == [[False, False, True], [True, False, False]]
+    assert not W.outlying(norms, kept, 0.0).any()
+    two = jnp.array([[True, False, False], [True, False, False]])
+    assert not W.outlying(norms, two, 100.0).any()
 
 
 @pytest.mark.slow

@@ -28,6 +28,7 @@ compilation (every mistake a one-line ValueError naming the key or value).
     window = 1.0                 # hybrid: s of each window of the windowed gradient (twmm_jax.windows)
     refine_steps = 1             # hybrid: optimiser steps along it on each generation's best candidate
     step_multiples = [1.0]       # hybrid: the candidates it injects, at these multiples of the steps' move (a line)
+    window_outlier = 0.0         # hybrid: drop windows whose gradient norm passes this many times the kept ones' median (0: none)
     time_limit = 0.0             # s of search (the history's elapsed_s): the run ends after the iteration that passes it; 0: none
 
     [bounds]                     # per tuned parameter, [low, high] (default: DEFAULT_BOUNDS)
@@ -93,6 +94,7 @@ TUNE_DEFAULTS: dict[str, Any] = {
     "start_spread": 0.3, "seed": 0, "horizon": 0.0, "figure_horizon": 0.0, "precision": "float32", "checkpoint_every": 1, "budget": 0, "popsize": 0,
     "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
     "deterministic": False, "streams": 1, "window": 1.0, "refine_steps": 1, "step_multiples": [1.0],
+    "window_outlier": 0.0,
     "time_limit": 0.0, "covariance": "full",
 }
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
@@ -233,6 +235,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     _number(t, "horizon", positive=False)
     _number(t, "figure_horizon", positive=False)
     _number(t, "window", positive=True)
+    _number(t, "window_outlier", positive=False)
     _number(t, "time_limit", positive=False)
     for key in ("iterations", "starts", "checkpoint_every", "streams", "refine_steps"):
         if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 1:

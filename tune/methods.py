@@ -163,13 +163,14 @@ class WindowedStep(NamedTuple):
     grad: np.ndarray  # its windowed gradient in z
     finite: bool  # some window of some scenario was kept: grad is finite
     windows: int  # windows differentiated (scenarios x windows)
-    dropped: int  # of them left out (fallen, before a fall, or not finite)
+    dropped: int  # of them left out (fallen, before a fall, not finite, or exploded)
+    exploded: int = 0  # of the dropped, those past tune.window_outlier times the kept windows' median norm
 
 
 class WindowedGradient(NamedTuple):
     """The hybrid's windowed gradient of a problem's training loss (windowed_gradient)."""
 
-    at: Callable  # (z, starts=None) -> (loss, grad, finite, windows, dropped); starts: generation's `take`
+    at: Callable  # (z, starts=None) -> (loss, grad, finite, windows, dropped, exploded); starts: generation's `take`
     generation: Callable  # (z batch) -> (loss, aux, starts): the forward's (loss, aux) and every window's start
     take: Callable  # (starts, i) -> candidate i's starts, for `at`
 
@@ -183,7 +184,8 @@ def windows_identity(cfg: dict[str, Any], problem: Problem, robot, n_steps: int,
 
     return {"model": X.model_digest(robot.mj_model), "weights": cfg["weights"], "controller": cfg["controller"],
             "names": list(problem.names), "low": np.asarray(problem.low, float).tolist(),
-            "high": np.asarray(problem.high, float).tolist(), "n_steps": n_steps, "rows": rows}
+            "high": np.asarray(problem.high, float).tolist(), "n_steps": n_steps, "rows": rows,
+            "outlier": float(cfg["tune"].get("window_outlier", 0.0))}
 
 
 def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> WindowedGradient:
@@ -207,7 +209,8 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> Wind
     parts = []
     for idx, n_steps in problem.buckets:
         win = W.make(robot, n_steps, min(rows * sim.DECIMATION, n_steps), problem.names,
-                     weights=cost.LossWeights(**cfg["weights"]), design=ctl.Design(**cfg["controller"]), transform=transform)
+                     weights=cost.LossWeights(**cfg["weights"]), design=ctl.Design(**cfg["controller"]), transform=transform,
+                     outlier=float(t.get("window_outlier", 0.0)))
         built = windows_identity(cfg, problem, robot, n_steps, rows)
         keep = lambda fn, name: X.jit(fn, name, built, precision.exported_dir())  # noqa: E731
         many = keep(jax.vmap(win.evaluate, in_axes=(0, None, None, None)), "windows_generation")
@@ -221,7 +224,7 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> Wind
 
     def at(z: np.ndarray, starts=None):
         zj = jnp.asarray(z, jnp.result_type(float))
-        grads, oks, losses, sizes, windows, dropped = [], [], [], [], 0, 0
+        grads, oks, losses, sizes, windows, dropped, exploded = [], [], [], [], 0, 0, 0
         for b, (idx, forward, gradient, _) in enumerate(parts):
             sc = part(scenarios, idx)
             start = forward(zj, problem.base, sc) if starts is None else starts[b]
@@ -231,9 +234,9 @@ def windowed_gradient(problem: Problem, cfg: dict[str, Any], robot=None) -> Wind
             oks.append(ok)
             losses.append(len(idx) * float(g.loss))
             sizes.append(len(idx))
-            windows, dropped = windows + int(g.windows), dropped + int(g.dropped)
+            windows, dropped, exploded = windows + int(g.windows), dropped + int(g.dropped), exploded + int(g.exploded)
         grad = np.sum(grads, axis=0) / max(sum(oks), 1)
-        return sum(losses) / sum(sizes), grad, sum(oks) > 0, windows, dropped
+        return sum(losses) / sum(sizes), grad, sum(oks) > 0, windows, dropped, exploded
 
     def generation(z: np.ndarray):
         zj = jnp.asarray(z, jnp.result_type(float))
@@ -252,7 +255,8 @@ class Hybrid(CMAES):
     """CMA-ES whose every generation also sends its best candidate down the windowed gradient:
     `refine_steps` steps of the configured optax optimiser (from a fresh state, the learning rate
     constant, global-norm clipped) along twmm_jax.windows' gradient of the training set in windows
-    of `tune.window` s (its norm taken in float64), and injects the result into the next generation
+    of `tune.window` s (its norm taken in float64; with tune.window_outlier, without the windows whose
+    norm passes that many times the kept windows' median), and injects the result into the next generation
     (pycma's `inject`), where CMA-ES evaluates and ranks it with the others; with
     `tune.step_multiples`, the candidates along that move at each multiple of it (a line search the
     next generation's rollouts run; the history's `injected` column holds each one's multiple).
@@ -292,12 +296,12 @@ class Hybrid(CMAES):
         opt_state = self.opt.init(zj)
         found = None
         for _ in range(self.t["refine_steps"]):
-            loss, grad, finite, windows, dropped = self.windowed.at(np.asarray(zj), starts)
+            loss, grad, finite, windows, dropped, exploded = self.windowed.at(np.asarray(zj), starts)
             starts = None  # a step moved z: its windows start where its own forward reaches
             if not finite:
-                found = found or (loss, grad, False, windows, dropped)
+                found = found or (loss, grad, False, windows, dropped, exploded)
                 break
-            found = (loss, grad, True, windows, dropped)
+            found = (loss, grad, True, windows, dropped, exploded)
             updates, opt_state = self.opt.update(jnp.asarray(clipped(grad, self.t["clip_norm"]), zj.dtype), opt_state, zj)
             zj = optax.apply_updates(zj, updates)
         return WindowedStep(np.asarray(zj), *found)
@@ -308,14 +312,15 @@ class Hybrid(CMAES):
         injected = injected_among(z, state.get("injected"), state.get("multiples"))
         loss, aux, gnorm, finite = self.evaluate(z)
         es.tell(list(z), [float(v) if np.isfinite(v) else 1e30 for v in loss])
-        aux = {**aux, "dropped": np.array(aux["dropped"]), "windows": np.zeros(len(z), np.int32), "injected": injected}
+        aux = {**aux, "dropped": np.array(aux["dropped"]), "windows": np.zeros(len(z), np.int32),
+               "exploded": np.zeros(len(z), np.int32), "injected": injected}
         gnorm = np.array(gnorm)
         nxt = None
         if np.isfinite(loss).any():
             best = int(np.nanargmin(np.where(np.isfinite(loss), loss, np.inf)))
             step = self.refine(z[best], self.windowed.take(self.starts, best) if self.starts is not None else None)
             gnorm[best] = norm64(step.grad) if step.finite else np.inf
-            aux["windows"][best], aux["dropped"][best] = step.windows, step.dropped
+            aux["windows"][best], aux["dropped"][best], aux["exploded"][best] = step.windows, step.dropped, step.exploded
             if step.finite:
                 nxt = along(z[best], step.z, self.multiples)
                 es.inject(list(nxt), force=True)  # candidates of the next generation, as they are

@@ -291,7 +291,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     CK.save(out, state)
     if method == "hybrid":
         print(f"{dropped} of {windows} windows left out of the hybrid's gradients (fallen, before a fall, "
-              f"or not finite)", file=sys.stderr)
+              f"not finite, or past tune.window_outlier)", file=sys.stderr)
     if method == "gradient":
         updates = sum(1 for r in state["history"])
         print(f"{skipped} of {updates} updates skipped for a gradient no scenario gave finitely; "

@@ -16,7 +16,12 @@ that ends less than `fall_onset` seconds before the fall, or one whose gradient 
 dropped from the sum and counted (Gradient.dropped): a fall freezes the state, and the gradient
 through it, or through the tipping that leads to it, says nothing about the gains (on a drawn
 partner the 1 s window before a fall had a gradient norm of 2e24 where the others had 0.01 to
-1.7: docs/gpu.md, "The whole task's gradient in windows").
+1.7: docs/gpu.md, "The whole task's gradient in windows"). With `outlier` > 0 a window whose
+gradient norm is more than `outlier` times the median of the kept windows' norms (every
+scenario's, in one program) is dropped too, and counted apart (Gradient.exploded): a window that
+runs close to an instability without falling has a gradient that grows with its length's
+exponential, and one such window otherwise decides the mean over the scenarios (the hybrid's
+steps from such gradients climbed at every length: docs/gpu.md, "What the gradient's steps did").
 
 The forward is the gradient method's own (MJX, `forward`), or the rollouts a search runs anyway
 (`evaluate`: the forward's rows reduced to each scenario's batch.Evaluation beside the starts, as
@@ -49,23 +54,29 @@ class Gradient(NamedTuple):
     grad: jax.Array  # (n,) mean over the scenarios of the sum of their kept windows' gradients
     finite: jax.Array  # bool: at least one window was kept (grad is then finite)
     windows: jax.Array  # int: windows differentiated (scenarios x windows)
-    dropped: jax.Array  # int: windows left out: fallen in, before or within fall_onset after them, or a non-finite gradient
+    dropped: jax.Array  # int: windows left out: fallen in, before or within fall_onset of a fall, non-finite, or exploded
     evaluation: B.Evaluation  # aggregated over the set (batch.aggregate)
     window_norms: jax.Array  # (scenarios, windows): each window's gradient norm (inf where not finite)
     window_fell: jax.Array  # (scenarios, windows) bool: the robot fell in or before the window
     window_kept: jax.Array  # (scenarios, windows) bool: the window's gradient is in the sum
+    exploded: Any = 0  # int: of the dropped, windows whose norm passed `outlier` times the kept windows' median
 
 
 class Windowed(NamedTuple):
     """forward(x, base, scenarios) -> starts; evaluate(x, base, scenarios, reference=None) -> (starts,
     batch.Evaluation of each scenario); gradient(x, base, scenarios, starts, reference=None) ->
-    Gradient. x is the differentiated vector (theta, or the tuner's coordinates through `transform`)."""
+    Gradient; per_window(x, base, scenarios, starts, reference=None) -> (each scenario's
+    batch.Evaluation, every window's gradient (scenarios, windows, n), its rows' fall flags), which
+    reduce(evaluations, grads, fallen, outlier) makes into gradient's Gradient. x is the
+    differentiated vector (theta, or the tuner's coordinates through `transform`)."""
 
     forward: Callable[..., Any]
     gradient: Callable[..., Gradient]
     evaluate: Callable[..., tuple]
     n_windows: int
     window_steps: int
+    per_window: Callable[..., tuple] = None
+    reduce: Callable[..., Gradient] = None
 
 
 def n_windows_for(n_steps: int, window_steps: int) -> int:
@@ -77,7 +88,7 @@ def make(
     robot: rb.Robot, n_steps: int, window_steps: int, names: Sequence[str], *, decimation: int = sim.DECIMATION,
     weights: cost.LossWeights = cost.LossWeights(), design: ctl.Design = ctl.Design(), fall_pitch: float = sim.FALL_PITCH,
     transform: Callable[[jax.Array], jax.Array] | None = None, checkpoint: bool = True, engine: str | E.Engine = "mjx",
-    fall_onset: float = 1.0,
+    fall_onset: float = 1.0, outlier: float = 0.0,
 ) -> Windowed:
     """The windowed gradient of the loss of n_steps (a multiple of decimation) in windows of
     window_steps (a multiple of decimation; a window >= n_steps: the full gradient).
@@ -85,7 +96,8 @@ def make(
     transform: maps the differentiated vector to the tuned parameters' values (default: identity;
     the tuner passes its coordinates' map). checkpoint: rematerialise each trace row's segment in
     the reverse pass (memory per row, not per step), as grad.make_loss. fall_onset: seconds before
-    a fall whose windows are dropped too (kept_windows)."""
+    a fall whose windows are dropped too (kept_windows). outlier: a window whose gradient norm passes
+    this many times the median of the kept windows' is dropped too (outlying; 0: none is)."""
     names = G.check_tunable(names)
     if n_steps <= 0 or n_steps % decimation:
         raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of decimation ({decimation})")
@@ -102,6 +114,8 @@ def make(
     if not fall_onset >= 0:
         raise ValueError(f"fall_onset must be a non-negative number of seconds, got {fall_onset}")
     onset_rows = int(round(fall_onset / dt))
+    if not outlier >= 0:
+        raise ValueError(f"outlier must be a non-negative factor over the windows' median gradient norm (0: off), got {outlier}")
 
     def params_of(x, base):
         return G.with_values(base, names, to_theta(x))
@@ -166,11 +180,12 @@ def make(
         return evs, grads, flags["fallen"]
 
     def reduce_one(grads, fallen):
+        """Each window's norm (inf where not finite), whether it fell in or before, and whether it is
+        clear of falls with a finite gradient (the outliers are taken over every scenario after)."""
         finite = jnp.all(jnp.isfinite(grads), axis=1)
-        keep, fell = kept_windows(fallen, finite, n_rows, onset_rows)
-        grad = jnp.sum(jnp.where(keep[:, None], grads, 0.0), axis=0)
+        clear, fell = kept_windows(fallen, finite, n_rows, onset_rows)
         norms = jnp.where(finite, jnp.linalg.norm(jnp.nan_to_num(grads), axis=1), jnp.inf)
-        return grad, jnp.sum(keep), norms, fell, keep
+        return norms, fell, clear
 
     def forward(x, base, scenarios):
         """The start state of every window of every scenario (stacked: scenarios x windows)."""
@@ -181,18 +196,28 @@ def make(
         gradient's)."""
         return jax.vmap(evaluate_one, in_axes=(None, None, 0, 0))(x, base, scenarios, reference)
 
-    def gradient(x, base, scenarios, starts, reference=None) -> Gradient:
-        evs, grads, fallen = windows_of(x, base, scenarios, starts, reference)
-        grads, kept, norms, fell, keep = jax.vmap(reduce_one)(grads, fallen)
-        values = evs.loss
-        ok = kept > 0
-        g = jnp.sum(jnp.where(ok[:, None], grads, 0.0), axis=0) / jnp.maximum(jnp.sum(ok), 1)
-        total = kept.shape[0] * n_windows
-        return Gradient(loss=jnp.mean(values), grad=g, finite=jnp.any(ok), windows=jnp.asarray(total),
-                        dropped=total - jnp.sum(kept), evaluation=B.aggregate(evs), window_norms=norms, window_fell=fell,
-                        window_kept=keep)
+    def per_window(x, base, scenarios, starts, reference=None):
+        return windows_of(x, base, scenarios, starts, reference)
 
-    return Windowed(forward, gradient, evaluate, n_windows, window_steps)
+    def reduce(evs, grads, fallen, outlier=outlier) -> Gradient:
+        """The Gradient of per_window's windows: the mean over the scenarios with a kept window of
+        the sum of their kept windows' gradients."""
+        norms, fell, clear = jax.vmap(reduce_one)(grads, fallen)
+        wild = outlying(norms, clear, outlier)
+        keep = clear & ~wild
+        kept = jnp.sum(keep, axis=1)
+        ok = kept > 0
+        per_scenario = jnp.sum(jnp.where(keep[..., None], grads, 0.0), axis=1)
+        g = jnp.sum(jnp.where(ok[:, None], per_scenario, 0.0), axis=0) / jnp.maximum(jnp.sum(ok), 1)
+        total = kept.shape[0] * n_windows
+        return Gradient(loss=jnp.mean(evs.loss), grad=g, finite=jnp.any(ok), windows=jnp.asarray(total),
+                        dropped=total - jnp.sum(kept), evaluation=B.aggregate(evs), window_norms=norms, window_fell=fell,
+                        window_kept=keep, exploded=jnp.sum(wild))
+
+    def gradient(x, base, scenarios, starts, reference=None) -> Gradient:
+        return reduce(*windows_of(x, base, scenarios, starts, reference))
+
+    return Windowed(forward, gradient, evaluate, n_windows, window_steps, per_window, reduce)
 
 
 def kept_windows(fallen: jax.Array, finite: jax.Array, n_rows: int, onset_rows: int) -> tuple[jax.Array, jax.Array]:
@@ -209,6 +234,16 @@ def kept_windows(fallen: jax.Array, finite: jax.Array, n_rows: int, onset_rows: 
     return finite & clear, jnp.any(fallen, axis=1)
 
 
+def outlying(norms: jax.Array, kept: jax.Array, factor: float) -> jax.Array:
+    """The kept windows (any shape, with their norms) whose norm is more than `factor` times the
+    median of the kept windows' norms; factor 0, or fewer than three kept windows (no median to hold
+    one to): none."""
+    if not factor:
+        return jnp.zeros(kept.shape, bool)
+    median = jnp.nanmedian(jnp.where(kept, norms, jnp.nan))
+    return kept & (jnp.sum(kept) > 2) & (norms > factor * median)
+
+
 def _split(rows: sim.Trace) -> tuple[dict, dict]:
     """A Trace's floating fields (differentiated) and the rest (the fall flags)."""
     d = rows._asdict()
@@ -222,4 +257,4 @@ def _trace(floats: dict, flags: dict, n_rows: int) -> sim.Trace:
     return sim.Trace(**flat)
 
 
-__all__ = ["Gradient", "Windowed", "kept_windows", "make", "n_windows_for"]
+__all__ = ["Gradient", "Windowed", "kept_windows", "make", "n_windows_for", "outlying"]
