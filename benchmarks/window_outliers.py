@@ -108,8 +108,8 @@ def grads(args, command: str) -> int:
             starts = jax.device_get(forward(zj, problem.base, sc))
             n = len(np.asarray(idx))
             k = args.per_call or n
-            parts = [jax.device_get(per_window(zj, problem.base, *(jax.tree.map(lambda a: a[i:i + k], t) for t in (sc, starts, ref))))
-                     for i in range(0, n, k)]
+            cut = lambda i: (jax.tree.map(lambda a: a[i:i + k], t) for t in (sc, starts, ref))  # noqa: E731
+            parts = [jax.device_get(per_window(zj, problem.base, *cut(i))) for i in range(0, n, k)]
             evs, g, fallen = jax.tree.map(lambda *a: np.concatenate(a), *parts)
             key = f"it{it}_b{b}"
             out.update({f"{key}_grads": np.asarray(g), f"{key}_fallen": np.asarray(fallen),
