@@ -18,10 +18,10 @@ through it, or through the tipping that leads to it, says nothing about the gain
 partner the 1 s window before a fall had a gradient norm of 2e24 where the others had 0.01 to
 1.7: docs/gpu.md, "The whole task's gradient in windows"). With `outlier` > 0 a window whose
 gradient norm is more than `outlier` times the median of the kept windows' norms (every
-scenario's, in one program) is dropped too, and counted apart (Gradient.exploded): a window that
-runs close to an instability without falling has a gradient that grows with its length's
-exponential, and one such window otherwise decides the mean over the scenarios (the hybrid's
-steps from such gradients climbed at every length: docs/gpu.md, "What the gradient's steps did").
+scenario's, in one program) is dropped too, and counted apart (Gradient.exploded): one exploding
+window otherwise decides the mean over the scenarios. The hybrid's float32 windows exploded where
+the same windows in float64 were tame, and no one factor recovered float64's steps (docs/gpu.md,
+"Where the exploding gradients came from"), so the tuner's default is 0.
 
 The forward is the gradient method's own (MJX, `forward`), or the rollouts a search runs anyway
 (`evaluate`: the forward's rows reduced to each scenario's batch.Evaluation beside the starts, as
