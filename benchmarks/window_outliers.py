@@ -124,27 +124,20 @@ def grads(args, command: str) -> int:
 
 def reduced(data, it: int, factor: float, n_rows_of) -> tuple[np.ndarray, int, int, int]:
     """(gradient, windows, dropped, exploded) of iteration `it`'s saved windows at an outlier
-    factor, over its buckets as tune.methods' windowed gradient takes it (each bucket's mean
-    weighted by its scenarios with a kept window)."""
+    factor, over its buckets as tune.methods' windowed gradient takes it (each bucket's
+    twmm_jax.windows.kept_mean weighted by its scenarios with a kept window)."""
     import jax.numpy as jnp
 
     from twmm_jax import windows as W
 
     total, oks, windows, dropped, exploded = 0.0, 0, 0, 0, 0
     for b in range(int(data["buckets"])):
-        g = np.asarray(data[f"it{it}_b{b}_grads"], float)
-        fallen = np.asarray(data[f"it{it}_b{b}_fallen"])
-        n_rows, onset = n_rows_of(b, fallen)
-        finite = np.all(np.isfinite(g), axis=2)
-        clear = np.stack([np.asarray(W.kept_windows(jnp.asarray(f), jnp.asarray(ok), n_rows, onset)[0])
-                          for f, ok in zip(fallen, finite)])
-        norms = np.where(finite, np.linalg.norm(np.nan_to_num(g), axis=2), np.inf)
-        wild = np.asarray(W.outlying(jnp.asarray(norms), jnp.asarray(clear), factor))
-        keep = clear & ~wild
-        ok = keep.any(axis=1)
-        total = total + np.sum(np.where(keep[..., None], g, 0.0), axis=(0, 1))
-        oks += int(ok.sum())
-        windows, dropped, exploded = windows + keep.size, dropped + int(keep.size - keep.sum()), exploded + int(wild.sum())
+        g = jnp.asarray(np.asarray(data[f"it{it}_b{b}_grads"], float))
+        fallen = jnp.asarray(data[f"it{it}_b{b}_fallen"])
+        grad, ok, _, _, keep, wild = W.kept_mean(g, fallen, *n_rows_of(b, fallen), factor)
+        total = total + int(np.sum(ok)) * np.asarray(grad)
+        oks += int(np.sum(ok))
+        windows, dropped, exploded = windows + keep.size, dropped + int(keep.size - np.sum(keep)), exploded + int(np.sum(wild))
     return total / max(oks, 1), windows, dropped, exploded
 
 

@@ -179,14 +179,6 @@ def make(
         (grads,) = pullback(jax.tree.map(flat, cotangent))  # (scenarios, windows, n)
         return evs, grads, flags["fallen"]
 
-    def reduce_one(grads, fallen):
-        """Each window's norm (inf where not finite), whether it fell in or before, and whether it is
-        clear of falls with a finite gradient (the outliers are taken over every scenario after)."""
-        finite = jnp.all(jnp.isfinite(grads), axis=1)
-        clear, fell = kept_windows(fallen, finite, n_rows, onset_rows)
-        norms = jnp.where(finite, jnp.linalg.norm(jnp.nan_to_num(grads), axis=1), jnp.inf)
-        return norms, fell, clear
-
     def forward(x, base, scenarios):
         """The start state of every window of every scenario (stacked: scenarios x windows)."""
         return jax.vmap(forward_one, in_axes=(None, None, 0))(x, base, scenarios)
@@ -200,18 +192,11 @@ def make(
         return windows_of(x, base, scenarios, starts, reference)
 
     def reduce(evs, grads, fallen, outlier=outlier) -> Gradient:
-        """The Gradient of per_window's windows: the mean over the scenarios with a kept window of
-        the sum of their kept windows' gradients."""
-        norms, fell, clear = jax.vmap(reduce_one)(grads, fallen)
-        wild = outlying(norms, clear, outlier)
-        keep = clear & ~wild
-        kept = jnp.sum(keep, axis=1)
-        ok = kept > 0
-        per_scenario = jnp.sum(jnp.where(keep[..., None], grads, 0.0), axis=1)
-        g = jnp.sum(jnp.where(ok[:, None], per_scenario, 0.0), axis=0) / jnp.maximum(jnp.sum(ok), 1)
-        total = kept.shape[0] * n_windows
+        """The Gradient of per_window's windows (kept_mean)."""
+        g, ok, norms, fell, keep, wild = kept_mean(grads, fallen, n_rows, onset_rows, outlier)
+        total = keep.size
         return Gradient(loss=jnp.mean(evs.loss), grad=g, finite=jnp.any(ok), windows=jnp.asarray(total),
-                        dropped=total - jnp.sum(kept), evaluation=B.aggregate(evs), window_norms=norms, window_fell=fell,
+                        dropped=total - jnp.sum(keep), evaluation=B.aggregate(evs), window_norms=norms, window_fell=fell,
                         window_kept=keep, exploded=jnp.sum(wild))
 
     def gradient(x, base, scenarios, starts, reference=None) -> Gradient:
@@ -232,6 +217,24 @@ def kept_windows(fallen: jax.Array, finite: jax.Array, n_rows: int, onset_rows: 
     ends = (jnp.arange(n_windows) + 1) * segments
     clear = ~jnp.any(fallen) | (ends <= first_fall - onset_rows)
     return finite & clear, jnp.any(fallen, axis=1)
+
+
+def kept_mean(grads: jax.Array, fallen: jax.Array, n_rows: int, onset_rows: int, outlier: float = 0.0) -> tuple:
+    """Every window's gradient (scenarios, windows, n) with its rows' fall flags (scenarios, windows,
+    rows) reduced as the windowed gradient takes them: (the mean over the scenarios with a kept
+    window of the sum of their kept windows' gradients, which scenarios have one, each window's norm
+    (inf where not finite), whether it fell in or before, whether it is kept, whether it is an
+    outlier). Kept: clear of falls with a finite gradient (kept_windows), and not outlying among
+    them (outlying, over every scenario)."""
+    finite = jnp.all(jnp.isfinite(grads), axis=2)
+    clear, fell = jax.vmap(kept_windows, in_axes=(0, 0, None, None))(fallen, finite, n_rows, onset_rows)
+    norms = jnp.where(finite, jnp.linalg.norm(jnp.nan_to_num(grads), axis=2), jnp.inf)
+    wild = outlying(norms, clear, outlier)
+    keep = clear & ~wild
+    ok = jnp.any(keep, axis=1)
+    per_scenario = jnp.sum(jnp.where(keep[..., None], grads, 0.0), axis=1)
+    g = jnp.sum(jnp.where(ok[:, None], per_scenario, 0.0), axis=0) / jnp.maximum(jnp.sum(ok), 1)
+    return g, ok, norms, fell, keep, wild
 
 
 def outlying(norms: jax.Array, kept: jax.Array, factor: float) -> jax.Array:
@@ -257,4 +260,4 @@ def _trace(floats: dict, flags: dict, n_rows: int) -> sim.Trace:
     return sim.Trace(**flat)
 
 
-__all__ = ["Gradient", "Windowed", "kept_windows", "make", "n_windows_for", "outlying"]
+__all__ = ["Gradient", "Windowed", "kept_mean", "kept_windows", "make", "n_windows_for", "outlying"]
