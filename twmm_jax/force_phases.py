@@ -9,7 +9,8 @@ phases' mean squares), and the time of a fall (the trace holds 0 N from then on,
 falls looks light). MuJoCo's C engine, float64, the controller's default design. Gains: the
 working paper gains and each run directory's or best_params.json's tuned gains given.
 
-    python -m twmm_jax.force_phases docs/tune_cpu_sep/seed3 --set partners --out docs/force_phases.csv
+    python -m twmm_jax.force_phases docs/tune_cpu_sep_zen5/seed0 docs/tune_cpu_sep_zen5/seed1 \
+        docs/tune_cpu_sep_zen5/seed2 docs/tune_cpu_sep_zen5/seed3 --set partners --out docs/force_phases_partners.csv
 """
 from __future__ import annotations
 
@@ -106,7 +107,7 @@ def format_table(df) -> str:
     head = "scenario".ljust(24) + "gains".ljust(width + 2) + "RMS N".rjust(7) + "".join(f"{k:>17s}" for k in kinds) + "   fell s"
     lines = [head, " " * (24 + width + 9) + "".join(f"{'N (share)':>17s}" for _ in kinds)]
     for _, r in df.iterrows():
-        cells = "".join("" .rjust(17) if r[f"{k} rms"] != r[f"{k} rms"] else
+        cells = "".join(" " * 17 if r[f"{k} rms"] != r[f"{k} rms"] else  # NaN: the scenario has no such phase
                         f"{r[f'{k} rms']:6.2f} ({100 * r[f'{k} share']:3.0f} %)".rjust(17) for k in kinds)
         fell = "up" if r["fell_s"] != r["fell_s"] else f"{r['fell_s']:.2f}"
         lines.append(str(r["scenario"]).ljust(24) + str(r["gains"]).ljust(width + 2) + f"{r['rms']:7.2f}" + cells + fell.rjust(9))
