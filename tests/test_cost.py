@@ -169,6 +169,28 @@ def test_configuration_hinge_starts_at_the_references_ratio_where_it_is_larger()
     assert float(cost.loss_terms(tr, w)["configuration"]) == pytest.approx(plain, rel=1e-12)
 
 
+def test_a_hold_shorter_than_configuration_hold_prices_no_reconfiguration():
+    """reference_of with holds: where a scenario holds still for less than configuration_hold its
+    hinge's target is inf, so its configuration term and that term's gradient are 0; a longer hold
+    keeps the base's ratio; without the weight the holds change nothing; with it, none is an error."""
+    n = 100
+    tr = _trace(n)._replace(fallen=jnp.zeros(n, bool))
+    both = jax.tree.map(lambda a: jnp.stack([a, a]), cost.metrics(tr, DT))  # two scenarios, one metrics each
+    w = cost.LossWeights(configuration_hold=15.0)
+    ref = cost.reference_of(both, w, holds=np.array([6.0, 20.0]))
+    assert np.isinf(ref.v_ratio[0]) and float(ref.v_ratio[1]) == float(both.v_ratio_loss[1])
+    short = jax.tree.map(lambda a: a[0], ref)
+    assert float(cost.loss_terms(tr, w, short)["configuration"]) == 0.0
+    g = jax.grad(lambda v: cost.loss_terms(tr._replace(manipulability=v), w, short)["configuration"])(tr.manipulability)
+    assert np.all(np.asarray(g) == 0.0)
+    long = jax.tree.map(lambda a: a[1], ref)
+    assert float(cost.loss_terms(tr, w, long)["configuration"]) > 0.0
+    off = cost.reference_of(both, cost.LossWeights(), holds=np.array([6.0, 20.0]))
+    assert np.array_equal(np.asarray(off.v_ratio), np.asarray(both.v_ratio_loss))
+    with pytest.raises(ValueError, match="configuration_hold needs each scenario's hold"):
+        cost.reference_of(both, w)
+
+
 def test_relative_burden_is_the_rms_force_over_the_references():
     """The relative burden: RMS |F_hum| (horizontal, hand-computed) over the reference's force,
     floored at relative_floor; 0 without a reference force; weighted into the loss."""

@@ -118,13 +118,15 @@ def _run(robot, cfg, batch, sset, engine: str, seconds: float):
 BASE_SET = {"paper": "paper", "table-iv": "table_iv"}  # the candidate that is each tune.base
 
 
-def _guarded(ev, base: int, cfg):
+def _guarded(ev, base: int, cfg, holds):
     """Evaluations (candidates x scenarios) with the loss's reference taken from candidate `base` on
     each scenario (its balance for the guard, its configuration ratio for the configuration
     term's hinge), as the training loss's (the base gains'), so that the loss column is the loss
     the run minimised (its force too, for the relative burden); a run with neither the guard nor the
-    relative burden had no reference: ev unchanged."""
+    relative burden had no reference: ev unchanged. holds: each scenario's hold after its stop
+    (scenarios.holds), for weights.configuration_hold."""
     import jax
+    import numpy as np
 
     from twmm_jax import batch as B
     from twmm_jax import cost
@@ -132,7 +134,7 @@ def _guarded(ev, base: int, cfg):
     weights = cost.LossWeights(**cfg["weights"])
     if not cost.uses_reference(weights):
         return ev
-    reference = cost.reference_of(jax.tree.map(lambda a: a[base][None, :], ev.metrics), weights)
+    reference = cost.reference_of(jax.tree.map(lambda a: a[base][None, :], ev.metrics), weights, np.asarray(holds)[None, :])
     return jax.device_get(B.guarded(ev, reference, weights))
 
 
@@ -199,7 +201,8 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
         own_rows = [tr.t.shape[2]] * every.size if horizon else [
             sim.n_steps_for(robot, d) // sim.DECIMATION for d in every.durations]
         ev = B.evaluation_over_rows(tr, robot.dt * sim.DECIMATION, own_rows, cost.LossWeights(**cfg["weights"]))
-        ev = _guarded(ev, list(cands).index(BASE_SET[cfg["tune"]["base"]]), cfg)
+        held = every._replace(durations=(horizon,) * every.size) if horizon else every  # the rows judged
+        ev = _guarded(ev, list(cands).index(BASE_SET[cfg["tune"]["base"]]), cfg, S.holds(held))
         if "paper" in bucket:  # the figure from the same rollouts: the paper's and the tuned gains
             col = int(np.flatnonzero(groups_of == "paper")[0])
             names = list(cands)
@@ -239,7 +242,7 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
         erows = []
         for eng in ("mjx", "c"):
             e = _guarded(_run(robot, cfg, small, sets["paper"], eng, seconds), list(picked).index(
-                BASE_SET[cfg["tune"]["base"]]), cfg)
+                BASE_SET[cfg["tune"]["base"]]), cfg, S.holds(sets["paper"]._replace(durations=(seconds,))))
             for i, name in enumerate(picked):
                 erows.append(_row("paper", name, eng, jax.tree.map(lambda a, i=i: a[i], e.metrics), e.loss[i],
                                   np.ones(1, bool)))

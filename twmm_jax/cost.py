@@ -139,6 +139,10 @@ class LossWeights(NamedTuple):
     # reconfiguring (a ratio of ~0.8) then costs ~6, more than the force it saves (~14 N RMS: ~3).
     configuration_target: float = 0.5
     configuration_softness: float = 0.05
+    # Only scenarios holding still this long after their stop (s) are priced for reconfiguring: on a
+    # shorter hold V is still falling, and the hinge prices how fast the base reconfigures rather than
+    # whether it does (reference_of: the hinge is off there). 0: every scenario is priced.
+    configuration_hold: float = 0.0
     # The balance guard: the balance deviation may not grow past a reference's, the base gains' on the
     # same scenario (the tuner's Problem computes it; without one the term is 0). The term is a smooth
     # hinge of the relative excess, ~max(0, balance_rms / reference - 1), guard_softness wide. 0: off
@@ -161,10 +165,18 @@ def uses_reference(weights: LossWeights) -> bool:
     return weights.guard > 0 or weights.relative_burden > 0
 
 
-def reference_of(metrics: Metrics, weights: LossWeights = LossWeights()) -> Reference:
+def reference_of(metrics: Metrics, weights: LossWeights = LossWeights(), holds=None) -> Reference:
     """The Reference that the base gains' metrics on each scenario give (the force only where the
-    relative burden is weighted)."""
-    return Reference(balance=metrics.balance_rms, v_ratio=metrics.v_ratio_loss,
+    relative burden is weighted). holds: each scenario's seconds at rest after its stop
+    (scenarios.holds; the metrics' last axis); where one is shorter than configuration_hold, the
+    configuration hinge's target is inf there, so that scenario's configuration term is 0."""
+    v_ratio = metrics.v_ratio_loss
+    if weights.configuration_hold > 0:
+        if holds is None:
+            raise ValueError("weights.configuration_hold needs each scenario's hold (reference_of's holds)")
+        short = jnp.asarray(holds) < weights.configuration_hold
+        v_ratio = jnp.where(short, jnp.inf, jnp.asarray(v_ratio))
+    return Reference(balance=metrics.balance_rms, v_ratio=v_ratio,
                      force=metrics.force_rms if weights.relative_burden > 0 else None)
 
 

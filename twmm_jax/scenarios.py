@@ -190,6 +190,17 @@ def stack(items: Sequence[human.Scenario], labels: Sequence[str],
     return ScenarioSet(batch, tuple(labels), max(own), own)
 
 
+def holds(sset: ScenarioSet) -> np.ndarray:
+    """Each scenario's seconds at rest after its stop: from the knot where its desired velocity
+    last reaches 0 to its own end (sset.durations); its whole length if it never moves."""
+    t, v = np.asarray(sset.scenarios.t_knots), np.linalg.norm(np.asarray(sset.scenarios.v_knots), axis=-1)
+    out = []
+    for j, own in enumerate(sset.durations):
+        moving = np.flatnonzero(v[j] > 0)
+        out.append(own - (t[j, moving[-1] + 1] if moving.size else 0.0))
+    return np.asarray(out, float)
+
+
 def length_buckets(durations: Sequence[float]) -> list[tuple[int, ...]]:
     """Indices into `durations` grouped for batches that run to their longest: longest first, each
     group holding the scenarios within a factor of two of its first (a short scenario batched with a
@@ -316,6 +327,6 @@ def held_out(seed: int = 1000, n_random: int = 8) -> SetSpec:
                    impedance_sigma=0.4, mass_range=(0.5, 1.5))
 
 
-__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "latin_hypercube", "length_buckets", "partner_range", "pad_knots",
+__all__ = ["ScenarioSet", "SetSpec", "build", "check_spec", "held_out", "holds", "latin_hypercube", "length_buckets", "partner_range", "pad_knots",
            "named", "parse_turning", "random_trajectory", "randomised", "stack", "TURNING_GRID", "TURNING_PREFIX",
            "turning_carries", "turning_carry", "turning_label"]
