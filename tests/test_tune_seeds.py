@@ -44,7 +44,7 @@ def test_checks_against_the_paper_gains(tmp_path):
     assert not df.loc[(3, "partners"), "ok_no_fall"] and df.loc[(3, "partners"), "ok_force"]
     assert not df.loc[(3, "turning"), "ok_force"] and df.loc[(3, "turning"), "ok_no_fall"]  # 1 % more force
     text = SD.format_table(df.reset_index())
-    assert "seeds meeting every check: 0 of 2" in text
+    assert "seeds meeting every check: 1 of 2 (seed 0)" in text  # seed 0 meets them, seed 3 does not
     assert "x (reconfigures)" in text and "x (force, peak)" in text
 
 

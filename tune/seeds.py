@@ -177,7 +177,8 @@ def format_table(df) -> str:
             f"{r['peak_paper']:6.1f}/{r['peak_tuned']:<6.1f} {r['balance_paper']:6.4f}/{r['balance_tuned']:<6.4f} "
             f"{r['falls_paper']:>4}/{r['falls_tuned']:<4} {v}  {mark(r['ok'])}{' (' + ', '.join(failed) + ')' if failed else ''}")
     met = sorted({r["seed"] for r in df.to_dict("records")} - {r["seed"] for r in df.to_dict("records") if not r["ok"]})
-    lines.append(f"seeds meeting every check: {', '.join(map(str, met)) or 'none'} of {df['seed'].nunique()}")
+    which = f" (seed{'s' if len(met) > 1 else ''} {', '.join(map(str, met))})" if met else ""
+    lines.append(f"seeds meeting every check: {len(met) or 'none'} of {df['seed'].nunique()}{which}")
     return "\n".join(lines)
 
 
