@@ -171,9 +171,11 @@ def test_the_papers_walk_is_named_with_a_hold_of_its_own():
 
 def test_holds_are_the_seconds_at_rest_after_the_stop():
     """scenarios.holds: a transport's t_hold, the paper's 45 s (human.PAPER_HOLD), a paper-hold<T>s
-    walk's T, a turning carry's 3 s; a scenario that never moves holds its whole length."""
+    walk's T, a turning carry's 3 s; a scenario that never moves holds its whole length, one that
+    ends moving none."""
     still = human.make_scenario(np.array([0.0, 4.0]), np.zeros((2, 2)))
+    moving = human.make_scenario(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 0.0], [0.2, 0.0], [0.2, 0.0]]))
     sset = S.stack([human.transport(distance=1.35, speed=0.45, t_hold=6.0), S.named("paper", G), S.named("paper-hold20s", G),
-                    S.turning_carry(1.0, 0.3, 1.0, 1.5, G), still], ["carry", "paper", "hold20", "turning", "still"])
-    assert S.holds(sset) == pytest.approx([6.0, human.PAPER_HOLD, 20.0, 3.0, 4.0], abs=1e-5)
+                    S.turning_carry(1.0, 0.3, 1.0, 1.5, G), still, moving], ["carry", "paper", "hold20", "turning", "still", "moving"])
+    assert S.holds(sset) == pytest.approx([6.0, human.PAPER_HOLD, 20.0, 3.0, 4.0, 0.0], abs=1e-5)
 

@@ -192,12 +192,18 @@ def stack(items: Sequence[human.Scenario], labels: Sequence[str],
 
 def holds(sset: ScenarioSet) -> np.ndarray:
     """Each scenario's seconds at rest after its stop: from the knot where its desired velocity
-    last reaches 0 to its own end (sset.durations); its whole length if it never moves."""
+    last reaches 0 to its own end (sset.durations); its whole length if it never moves, 0 if it
+    ends moving."""
     t, v = np.asarray(sset.scenarios.t_knots), np.linalg.norm(np.asarray(sset.scenarios.v_knots), axis=-1)
     out = []
     for j, own in enumerate(sset.durations):
         moving = np.flatnonzero(v[j] > 0)
-        out.append(own - (t[j, moving[-1] + 1] if moving.size else 0.0))
+        if not moving.size:
+            out.append(own)
+        elif moving[-1] + 1 < t.shape[1]:
+            out.append(max(0.0, own - t[j, moving[-1] + 1]))
+        else:
+            out.append(0.0)
     return np.asarray(out, float)
 
 
