@@ -139,9 +139,10 @@ class LossWeights(NamedTuple):
     # reconfiguring (a ratio of ~0.8) then costs ~6, more than the force it saves (~14 N RMS: ~3).
     configuration_target: float = 0.5
     configuration_softness: float = 0.05
-    # Only scenarios holding still this long after their stop (s) are priced for reconfiguring: on a
-    # shorter hold V is still falling, and the hinge prices how fast the base reconfigures rather than
-    # whether it does (reference_of: the hinge is off there). 0: every scenario is priced.
+    # Only scenarios holding still this long after their stop (s: their own hold, scenarios.holds, or
+    # to the horizon where one is set) are priced for reconfiguring: on a shorter hold V is still
+    # falling, and the hinge prices how fast the base reconfigures rather than whether it does
+    # (reference_of: the hinge is off there). 0: every scenario is priced.
     configuration_hold: float = 0.0
     # The balance guard: the balance deviation may not grow past a reference's, the base gains' on the
     # same scenario (the tuner's Problem computes it; without one the term is 0). The term is a smooth
