@@ -9,10 +9,10 @@ from twmm_jax import scenarios as S
 from twmm_jax.control import params as P
 
 
-def test_the_phases_of_a_transport_and_of_a_turning_carry():
+def test_the_phases_of_a_transport_and_of_a_turning_carry(robot):
     tr = human.transport(distance=1.35, speed=0.45)
     assert F.phase_kinds(tr.t_knots, tr.v_knots) == ["rest", "speed-up", "cruise", "slow-down", "hold"]
-    turn = S.turning_carry(1.0, 0.3, 1.0, 1.5, 9.81)
+    turn = S.turning_carry(1.0, 0.3, 1.0, 1.5, float(robot.geometry.gravity))
     assert F.phase_kinds(turn.t_knots, turn.v_knots) == ["rest", "speed-up", "cruise", "turn", "cruise", "slow-down", "hold"]
 
 
@@ -54,6 +54,6 @@ def test_the_working_gains_fall_in_the_heavy_carrys_speed_up(robot):
     assert "carry-x2-2.5kg" in F.format_table(df)
 
 
-def test_a_bad_set_is_named():
+def test_a_bad_set_is_named(robot):
     with pytest.raises(ValueError, match="--set must be one of partners, held_out, turning, got 'bogus'"):
-        F.scenario_set("bogus", 9.81)
+        F.scenario_set("bogus", float(robot.geometry.gravity))

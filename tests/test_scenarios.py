@@ -178,4 +178,5 @@ def test_holds_are_the_seconds_at_rest_after_the_stop():
     sset = S.stack([human.transport(distance=1.35, speed=0.45, t_hold=6.0), S.named("paper", G), S.named("paper-hold20s", G),
                     S.turning_carry(1.0, 0.3, 1.0, 1.5, G), still, moving], ["carry", "paper", "hold20", "turning", "still", "moving"])
     assert S.holds(sset) == pytest.approx([6.0, human.PAPER_HOLD, 20.0, 3.0, 4.0, 0.0], abs=1e-5)
+    assert S.holds(sset, horizon=12.0)[:2] == pytest.approx([12.0 - 5.0, 12.0 - 5.333333], abs=1e-5)  # to the horizon
 

@@ -201,8 +201,7 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
         own_rows = [tr.t.shape[2]] * every.size if horizon else [
             sim.n_steps_for(robot, d) // sim.DECIMATION for d in every.durations]
         ev = B.evaluation_over_rows(tr, robot.dt * sim.DECIMATION, own_rows, cost.LossWeights(**cfg["weights"]))
-        held = every._replace(durations=(horizon,) * every.size) if horizon else every  # the rows judged
-        ev = _guarded(ev, list(cands).index(BASE_SET[cfg["tune"]["base"]]), cfg, S.holds(held))
+        ev = _guarded(ev, list(cands).index(BASE_SET[cfg["tune"]["base"]]), cfg, S.holds(every, horizon))
         if "paper" in bucket:  # the figure from the same rollouts: the paper's and the tuned gains
             col = int(np.flatnonzero(groups_of == "paper")[0])
             names = list(cands)
@@ -242,7 +241,7 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
         erows = []
         for eng in ("mjx", "c"):
             e = _guarded(_run(robot, cfg, small, sets["paper"], eng, seconds), list(picked).index(
-                BASE_SET[cfg["tune"]["base"]]), cfg, S.holds(sets["paper"]._replace(durations=(seconds,))))
+                BASE_SET[cfg["tune"]["base"]]), cfg, S.holds(sets["paper"], seconds))
             for i, name in enumerate(picked):
                 erows.append(_row("paper", name, eng, jax.tree.map(lambda a, i=i: a[i], e.metrics), e.loss[i],
                                   np.ones(1, bool)))

@@ -122,8 +122,8 @@ def build(cfg: dict[str, Any], robot: rb.Robot, section: str = "scenarios", scen
         # the base's own rollouts on the set, once: its balance and force on each scenario (the base
         # itself, not the start: a term the base leaves off starts on, T.start_theta)
         ev = each_batch(jax.tree.map(lambda a: jnp.asarray(a)[None], base), jax.tree.map(jnp.asarray, scen.scenarios))
-        held = scen._replace(durations=(t["horizon"],) * scen.size) if t["horizon"] else scen  # the rows judged
-        reference = cost.reference_of(jax.tree.map(lambda a: np.asarray(a)[0], ev.metrics), weights, S.holds(held))
+        reference = cost.reference_of(jax.tree.map(lambda a: np.asarray(a)[0], ev.metrics), weights,
+                                      S.holds(scen, t["horizon"]))
     return Problem(names, low, high, base, z0, scen, buckets, gradient, t["engine"], evaluate_batch, reference)
 
 

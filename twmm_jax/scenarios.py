@@ -190,18 +190,19 @@ def stack(items: Sequence[human.Scenario], labels: Sequence[str],
     return ScenarioSet(batch, tuple(labels), max(own), own)
 
 
-def holds(sset: ScenarioSet) -> np.ndarray:
+def holds(sset: ScenarioSet, horizon: float = 0.0) -> np.ndarray:
     """Each scenario's seconds at rest after its stop: from the knot where its desired velocity
-    last reaches 0 to its own end (sset.durations); its whole length if it never moves, 0 if it
-    ends moving."""
+    last reaches 0 to its own end (sset.durations), or to `horizon` where one is given (> 0: the
+    rows a run over a horizon judges); its whole length if it never moves, 0 if it ends moving."""
     t, v = np.asarray(sset.scenarios.t_knots), np.linalg.norm(np.asarray(sset.scenarios.v_knots), axis=-1)
+    ends = (horizon,) * sset.size if horizon > 0 else sset.durations
     out = []
-    for j, own in enumerate(sset.durations):
+    for j, end in enumerate(ends):
         moving = np.flatnonzero(v[j] > 0)
         if not moving.size:
-            out.append(own)
+            out.append(end)
         elif moving[-1] + 1 < t.shape[1]:
-            out.append(max(0.0, own - t[j, moving[-1] + 1]))
+            out.append(max(0.0, end - t[j, moving[-1] + 1]))
         else:
             out.append(0.0)
     return np.asarray(out, float)
