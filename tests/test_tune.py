@@ -84,6 +84,29 @@ def test_black_box_baselines_spend_the_gradient_runs_rollout_budget(random_run, 
     assert RE.load_best(out)["method"] == method
 
 
+def test_cmaes_polish_steps_from_its_best_candidate_inside_the_budget(random_run, tmp_path):
+    """tune.polish 1: the budget's 3 generations of 4, then one compass step, the best candidate's
+    2 d coordinate moves (each row differs from that candidate in one parameter), all counted in
+    the history's rollouts."""
+    out = tmp_path / "polish"
+    d = len(P.TUNABLE)
+    budget = 3 * 4 * 2 + 2 * d * 2 + 7  # 2 scenarios; the odd 7 rollouts buy no generation
+    r = _tune([*COMMON, "--method", "cmaes", "--popsize", "4", "--budget", str(budget), "--polish", "1",
+               "--out", str(out), "--no-evaluate"])
+    assert r.returncode == 0, r.stderr
+    assert f"4 iterations (3 generations, then 1 compass steps of {2 * d} candidates)" in r.stderr
+    h = _history(out)
+    assert h.groupby("iteration").size().tolist() == [4, 4, 4, 2 * d]
+    assert h.rollouts.max() == budget - 7
+    cma = h[h.iteration < 3]
+    best = cma.loc[cma.loss.idxmin(), list(P.TUNABLE)].to_numpy(float)
+    moves = h[h.iteration == 3][list(P.TUNABLE)].to_numpy(float)
+    changed = ~np.isclose(moves, best, rtol=1e-12, atol=0)
+    assert changed.sum(axis=1).tolist() == [1] * (2 * d)  # one parameter each
+    assert changed.sum(axis=0).tolist() == [2] * d  # each parameter down and up
+    assert RE.load_best(out)["best"]["loss"] == pytest.approx(h[h.fell < 0.5].loss.min())
+
+
 def test_a_time_limit_ends_the_search_and_finishes_the_run(random_run, tmp_path):
     out = tmp_path / "timed"
     r = _tune([*COMMON, "--method", "random", "--iterations", "50", "--time-limit", "1e-6", "--out", str(out),

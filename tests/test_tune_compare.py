@@ -12,16 +12,29 @@ from tune import config as C
 def test_every_method_gets_the_cpu_defaults_budget():
     cfg = C.resolve(C.defaults(gpu=False))  # 17 parameters, 2,808 rollouts, 9 scenarios
     plan = CMP.plan(cfg, 9)
-    assert plan["gradient"] == {"starts": 24, "iterations": 13}  # twice CMA-ES's 4 + 3 ln 17 = 12 a generation
-    assert plan["cmaes"] == plan["random"] == {"budget": 2808, "popsize": 24}
+    polish = cfg["tune"]["polish"]  # CMA-ES's compass steps, inside its budget
+    assert plan["gradient"] == {"starts": 24, "iterations": 13, "polish": 0}  # twice CMA-ES's 4 + 3 ln 17 = 12 a generation
+    assert plan["cmaes"] == {"budget": 2808, "popsize": 24, "polish": polish}
+    assert plan["random"] == {"budget": 2808, "popsize": 24, "polish": 0}
     spent = {m: (p.get("budget") or p["starts"] * p["iterations"] * 9) for m, p in plan.items()}
     assert set(spent.values()) == {2808}
+
+
+def test_cmaes_keeps_its_polish_in_the_same_budget_and_the_others_have_none():
+    from tune import methods as M
+
+    cfg = C.resolve(C.merge(C.defaults(gpu=False), {"tune": {"polish": 2}}))
+    plan = CMP.plan(cfg, 9)
+    assert plan["cmaes"]["polish"] == 2 and plan["gradient"]["polish"] == plan["random"]["polish"] == 0
+    t = {**cfg["tune"], **plan["cmaes"]}  # 2 steps of 34 candidates x 9 scenarios, then 10 generations of 24
+    assert M.generations_for("cmaes", t, 17, 9) == 10 and M.iterations_for("cmaes", t, 17, 9) == 12
+    assert 10 * 24 * 9 + 2 * 34 * 9 <= 2808
 
 
 def test_a_budget_between_iterations_is_rounded_down_for_all_and_too_small_is_an_error():
     cfg = C.resolve(C.merge(C.defaults(gpu=False), {"tune": {"budget": 80, "popsize": 6}}))
     plan = CMP.plan(cfg, 3)  # 18 rollouts an iteration: 4 iterations, 72 rollouts
-    assert plan["gradient"] == {"starts": 6, "iterations": 4} and plan["cmaes"]["budget"] == 72
+    assert plan["gradient"] == {"starts": 6, "iterations": 4, "polish": 0} and plan["cmaes"]["budget"] == 72
     small = C.resolve(C.merge(C.defaults(gpu=False), {"tune": {"budget": 10}}))
     with pytest.raises(ValueError, match="buys no iteration of 24 candidates x 3 scenarios"):
         CMP.plan(small, 3)

@@ -111,6 +111,10 @@ def test_file_then_flags_override(tmp_path):
     (["--method", "hybrid", "--popsize", "3", "--step-multiples", "1,2,4"], "injects 3 candidates into generations of tune.popsize = 3"),
     (["--method", "hybrid", "--window-outlier", "-5"], "tune.window_outlier must be a non-negative number"),
     (["--streams", "0"], "tune.streams must be a positive integer"),
+    (["--method", "cmaes", "--polish", "-1"], "tune.polish must be a non-negative integer, got -1"),
+    (["--method", "cmaes", "--polish-step", "0"], "tune.polish_step must be a positive number, got 0"),
+    (["--method", "random", "--polish", "2"], "tune.polish = 2 takes compass steps after CMA-ES; method 'random' has none"),
+    (["--method", "cmaes", "--budget", "500", "--polish", "2"], "tune.polish = 2 takes 612 of the budget's 500 rollouts"),
     (["--time-limit", "-5"], "tune.time_limit must be a non-negative number, got -5.0"),
     (["--time-limit", "inf"], "tune.time_limit must be a non-negative number, got inf"),
     (["--method", "gradient", "--streams", "2"], "tune.streams = 2 splits the forward rollouts of cmaes and random"),
@@ -176,7 +180,7 @@ def test_covariance_lets_cma_es_learn_a_correlation_or_not(covariance):
     from tune import methods as M
 
     t = {**C.resolve(C.defaults(False))["tune"], "covariance": covariance, "popsize": 8, "start_spread": 0.5}
-    es = M.CMAES(types.SimpleNamespace(z0=np.zeros(4)), t).init(np.random.default_rng(0))["es"]
+    es = M.CMAES(types.SimpleNamespace(z0=np.zeros(4), scenarios=types.SimpleNamespace(size=1)), t).init(np.random.default_rng(0))["es"]
     for _ in range(30):
         z = np.asarray(es.ask())
         es.tell(list(z), [float((a + b) ** 2 + 0.01 * (a - b) ** 2 + c ** 2 + d ** 2) for a, b, c, d in z])

@@ -131,3 +131,69 @@ def test_the_windows_programs_are_kept_by_what_they_close_over(tuner_problem, ro
     assert M.windows_identity(cfg, narrower, robot, SHORT_STEPS, 10) != same
     assert M.windows_identity(cfg, tuner_problem, robot, SHORT_STEPS, 20) != same
     assert M.windows_identity(cfg, tuner_problem, rb.load(variant="ideal"), SHORT_STEPS, 10) != same
+
+
+def test_the_compass_moves_each_coordinate_both_ways():
+    z = np.array([0.5, -1.0, 2.0])
+    moves = M.compass(z, 0.25)
+    assert moves.shape == (6, 3)
+    np.testing.assert_array_equal(moves - z, np.repeat(np.eye(3), 2, axis=0) * np.tile([-0.25, 0.25], 3)[:, None])
+
+
+def _quadratic_cmaes(t_over, centre, fell_beyond=np.inf):
+    """A CMAES on a stub problem (3 parameters, 1 scenario) whose loss is |z - centre|^2, a candidate
+    with a coordinate past fell_beyond falling (the forward of a real problem: its loss and aux)."""
+    from types import SimpleNamespace
+
+    from tune import config as C
+
+    t = {**C.TUNE_DEFAULTS, "method": "cmaes", "popsize": 4, "budget": 4 * 3 + 2 * 2 * 3, "polish": 2,
+         "covariance": "diagonal", **t_over}
+    problem = SimpleNamespace(z0=np.zeros(3), scenarios=SimpleNamespace(size=1, scenarios=None), reference=None)
+    cm = M.CMAES(problem, t)
+
+    def fwd(z, scenarios, reference):
+        z = np.asarray(z)
+        return np.sum((z - centre) ** 2, axis=1), {"fell": (np.abs(z) > fell_beyond).any(axis=1).astype(float)}
+
+    cm.fwd = fwd
+    return cm
+
+
+def test_after_the_budgets_generations_the_compass_steps_from_cmaes_best():
+    """The budget buys 3 generations of 4 and 2 compass steps of 6: each step evaluates the 6
+    moves of the incumbent, moves to the best where it is lower (a closed-form quadratic), else
+    halves the step; the state pickles between steps."""
+    centre = np.array([0.5, 0.0, 0.0])
+    cm = _quadratic_cmaes({"polish_step": 0.5}, centre)
+    assert cm.generations == 3 and M.iterations_for("cmaes", cm.t, 3, 1) == 5
+    state = cm.init(np.random.default_rng(0))
+    for _ in range(3):
+        state, z, *_ = cm.advance(state)
+        assert z.shape == (4, 3) and "polish" not in state
+    start, start_loss = np.asarray(state["es"].result.xbest), state["es"].result.fbest
+    state = pickle.loads(pickle.dumps(state))
+    state, z, loss, aux, gnorm, finite = cm.advance(state)
+    np.testing.assert_allclose(z, M.compass(start, 0.5))
+    np.testing.assert_allclose(loss, np.sum((z - centre) ** 2, axis=1))
+    best = int(np.argmin(loss))
+    moved = loss[best] < start_loss
+    np.testing.assert_array_equal(state["polish"]["z"], z[best] if moved else start)
+    assert state["polish"]["step"] == (0.5 if moved else 0.25)
+    assert state["polish"]["loss"] == pytest.approx(min(loss[best], start_loss))
+
+
+def test_a_compass_step_that_finds_nothing_lower_halves_the_step_and_never_takes_a_fall():
+    """From the optimum no move is lower: the incumbent stays and the step halves. A move that
+    falls is never taken, however low its loss (the stub falls past |z| 0.3: every move of 0.5)."""
+    cm = _quadratic_cmaes({"polish_step": 0.5}, np.zeros(3))
+    state = cm.init(np.random.default_rng(1))
+    state["es"].countiter = cm.generations  # as if CMA-ES's generations were spent
+    state["polish"] = {"z": np.zeros(3), "loss": 0.0, "step": 0.5}
+    state, *_ = cm.advance(state)
+    assert state["polish"] == {"z": pytest.approx(np.zeros(3)), "loss": 0.0, "step": 0.25}
+    cm = _quadratic_cmaes({"polish_step": 0.5}, np.array([0.5, 0.0, 0.0]), fell_beyond=0.3)
+    state["polish"] = {"z": np.zeros(3), "loss": 0.25, "step": 0.5}
+    state, z, loss, aux, *_ = cm.advance(state)
+    assert loss.min() == 0.0 and aux["fell"][np.argmin(loss)] == 1.0  # the lowest move fell
+    assert state["polish"]["step"] == 0.25 and state["polish"]["loss"] == 0.25

@@ -63,8 +63,9 @@ def plan(cfg: dict[str, Any], n_scenarios: int) -> dict[str, dict[str, int]]:
         raise ValueError(f"a budget of {budget} rollouts buys no iteration of {lam} candidates x {n_scenarios} "
                          f"scenarios ({per_iteration} rollouts); raise --budget")
     spent = iterations * per_iteration
-    return {"gradient": {"starts": lam, "iterations": iterations},
-            "cmaes": {"budget": spent, "popsize": lam}, "random": {"budget": spent, "popsize": lam}}
+    return {"gradient": {"starts": lam, "iterations": iterations, "polish": 0},  # tune.polish: CMA-ES's, in its budget
+            "cmaes": {"budget": spent, "popsize": lam, "polish": t["polish"]},
+            "random": {"budget": spent, "popsize": lam, "polish": 0}}
 
 
 def _shared(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -158,7 +159,9 @@ def run(args, rest: list[str]) -> int:
     if not done and not stopped:
         raise ValueError(f"no method has run in {out}")
     frames = [judge(out, done, args.judge_engine, args.judge_precision, args.judge_horizon)] if done else []
-    total = {m: flags[m].get("iterations") or flags[m]["budget"] // (flags[m]["popsize"] * n_sc) for m in METHODS}
+    from tune import methods as M
+
+    total = {m: M.iterations_for(m, {**cfg["tune"], **flags[m]}, len(cfg["tune"]["params"]), n_sc) for m in METHODS}
     frames += [progress(out, stopped, total)] if stopped else []
     df = pd.concat(frames, ignore_index=True)
     df.to_csv(out / "compare.csv", index=False)

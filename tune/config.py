@@ -20,6 +20,8 @@ compilation (every mistake a one-line ValueError naming the key or value).
     budget = 0                   # cmaes / random: rollouts; 0: the gradient run's (iterations x starts x scenarios)
     popsize = 0                  # cmaes / random: candidates per iteration; 0: CMA-ES's default 4 + 3 ln d
     covariance = "full"          # cmaes / hybrid: full | diagonal (sep-CMA-ES: faster to learn in a short search)
+    polish = 0                   # cmaes: compass steps from CMA-ES's best after its generations (2 x params candidates each, in the budget)
+    polish_step = 0.5            # cmaes: the compass step's first size, in transformed coordinates (halved where no move helps)
     engine = "auto"              # forward rollouts (cmaes, random, evaluation): mjx | c | auto (c on a CPU)
     gradient_mode = "reverse"    # reverse | forward (the gradient always runs on MJX)
     truncate_every = 0           # stop gradients through the state every N trace rows (0: never)
@@ -95,7 +97,7 @@ TUNE_DEFAULTS: dict[str, Any] = {
     "engine": "auto", "gradient_mode": "reverse", "truncate_every": 0,
     "deterministic": False, "streams": 1, "window": 1.0, "refine_steps": 1, "step_multiples": [1.0],
     "window_outlier": 0.0,
-    "time_limit": 0.0, "covariance": "full",
+    "time_limit": 0.0, "covariance": "full", "polish": 0, "polish_step": 0.5,
 }
 # Training partners drawn over the range a user meets (scenarios.partner_range's corners: impedance
 # x0.5 to x2 is +-1.5 sigma at sigma 0.45; objects 0.5 to 2.5 kg).
@@ -237,12 +239,13 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     _number(t, "window", positive=True)
     _number(t, "window_outlier", positive=False)
     _number(t, "time_limit", positive=False)
+    _number(t, "polish_step", positive=True)
     for key in ("iterations", "starts", "checkpoint_every", "streams", "refine_steps"):
         if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 1:
             raise ValueError(f"tune.{key} must be a positive integer, got {t[key]!r}")
     if not isinstance(t["deterministic"], bool):
         raise ValueError(f"tune.deterministic must be true or false, got {t['deterministic']!r}")
-    for key in ("seed", "budget", "popsize", "truncate_every"):
+    for key in ("seed", "budget", "popsize", "truncate_every", "polish"):
         if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 0:
             raise ValueError(f"tune.{key} must be a non-negative integer, got {t[key]!r}")
     if t["streams"] > 1 and t["method"] == "gradient":
@@ -271,6 +274,9 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
     if len(set(names)) != len(names):
         raise ValueError(f"tune.params names {next(n for n in names if names.count(n) > 1)!r} twice")
     t["params"] = list(names)
+    if t["polish"] and t["method"] != "cmaes":
+        raise ValueError(f"tune.polish = {t['polish']} takes compass steps after CMA-ES; method {t['method']!r} "
+                         f"has none: leave it 0")
     for n in cfg["bounds"]:
         if n not in P.FIELDS:
             raise ValueError(f"unknown parameter {n!r} in [bounds]; known: {', '.join(P.FIELDS)}")
@@ -307,6 +313,14 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
         except ValueError as e:
             raise ValueError(str(e).replace("scenarios.", f"{section}.")) from None
         cfg[section] = {**spec._asdict(), "names": list(spec.names), "mass_range": list(spec.mass_range)}
+    if t["polish"]:
+        n_sc = len(cfg["scenarios"]["names"]) + cfg["scenarios"]["n_random"]
+        budget = t["budget"] or t["iterations"] * t["starts"] * n_sc
+        lam = t["popsize"] or cmaes_popsize(len(names))
+        if budget - t["polish"] * 2 * len(names) * n_sc < lam * n_sc:
+            raise ValueError(f"tune.polish = {t['polish']} takes {t['polish'] * 2 * len(names) * n_sc} of the budget's "
+                             f"{budget} rollouts ({2 * len(names)} candidates x {n_sc} scenarios a step), leaving "
+                             f"CMA-ES no generation of {lam} candidates: raise tune.budget or lower tune.polish")
     return cfg
 
 

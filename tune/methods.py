@@ -36,11 +36,27 @@ def population_size(method: str, t: dict[str, Any], d: int) -> int:
 
 
 def iterations_for(method: str, t: dict[str, Any], d: int, n_scenarios: int) -> int:
-    """Iterations of a method: the configured ones (gradient), or as many as the rollout budget buys."""
+    """Iterations of a method: the configured ones (gradient), or as many as the rollout budget buys
+    (cmaes: its generations, then tune.polish compass steps)."""
     if method == "gradient":
         return t["iterations"]
+    return generations_for(method, t, d, n_scenarios) + (t["polish"] if method == "cmaes" else 0)
+
+
+def generations_for(method: str, t: dict[str, Any], d: int, n_scenarios: int) -> int:
+    """The population iterations (cmaes, random, hybrid) the rollout budget buys after cmaes'
+    polish steps (2 d candidates each: CMAES.polish)."""
     budget = t["budget"] or t["iterations"] * t["starts"] * n_scenarios
+    if method == "cmaes":
+        budget -= t["polish"] * 2 * d * n_scenarios
     return max(1, budget // (population_size(method, t, d) * n_scenarios))
+
+
+def compass(z: np.ndarray, step: float) -> np.ndarray:
+    """The 2 d coordinate moves of z by +-step (rows: z - step e_0, z + step e_0, z - step e_1, ...)."""
+    z = np.asarray(z, float)
+    moves = np.repeat(np.eye(z.size), 2, axis=0) * np.tile([-step, step], z.size)[:, None]
+    return z[None, :] + moves
 
 
 def step_fn(problem: Problem, opt: optax.GradientTransformation):
@@ -110,7 +126,7 @@ class _BlackBox:
 
     def evaluate(self, z: np.ndarray):
         zj = jnp.asarray(z, jnp.result_type(float))
-        if self.sharding is not None:
+        if self.sharding is not None and z.shape[0] % len(self.sharding.device_set) == 0:  # a polish step's 2 d may not split
             zj = jax.device_put(zj, self.sharding)
         loss, aux = self.fwd(zj, self.problem.scenarios.scenarios, self.problem.reference)
         finite = np.isfinite(loss)
@@ -137,7 +153,17 @@ def _forward(problem: Problem):
 
 
 class CMAES(_BlackBox):
+    """pycma's CMA-ES for the budget's generations, then `tune.polish` compass steps from the best
+    candidate it evaluated: each evaluates the 2 d coordinate moves of the incumbent by
+    +-`tune.polish_step` (in z), moves to the best of them that stays up where it lowers the loss,
+    and otherwise halves the step (off by default: as the CPU default's last rollouts, two steps
+    bought what its last three generations buy; docs/tuning.md, "Seeds")."""
+
     name = "cmaes"
+
+    def __init__(self, problem: Problem, t: dict[str, Any], sharding=None, cfg: dict[str, Any] | None = None):
+        super().__init__(problem, t, sharding, cfg)
+        self.generations = generations_for(self.name, t, problem.z0.size, problem.scenarios.size)
 
     def init(self, rng: np.random.Generator) -> dict[str, Any]:
         import cma
@@ -149,10 +175,25 @@ class CMAES(_BlackBox):
 
     def advance(self, state: dict[str, Any]):
         es = state["es"]
+        if self.t["polish"] and es.countiter >= self.generations:
+            return self.polish(state)
         z = np.asarray(es.ask())
         loss, aux, gnorm, finite = self.evaluate(z)
         es.tell(list(z), [float(v) if np.isfinite(v) else 1e30 for v in loss])
         return {"es": es}, z, loss, aux, gnorm, finite
+
+    def polish(self, state: dict[str, Any]):
+        """One compass step (the class's docstring); its incumbent, loss and step pickle in the state."""
+        es, inc = state["es"], state.get("polish")
+        if inc is None:  # the first: CMA-ES's best (its fallen or non-finite ones carry their loss, or 1e30)
+            inc = {"z": np.asarray(es.result.xbest, float), "loss": float(es.result.fbest), "step": float(self.t["polish_step"])}
+        z = compass(inc["z"], inc["step"])
+        loss, aux, gnorm, finite = self.evaluate(z)
+        kept = np.where(np.asarray(finite) & (np.asarray(aux["fell"]) < 0.5), loss, np.inf)
+        j = int(np.argmin(kept))
+        inc = ({"z": z[j], "loss": float(kept[j]), "step": inc["step"]} if kept[j] < inc["loss"]
+               else {**inc, "step": inc["step"] / 2})
+        return {"es": es, "polish": inc}, z, loss, aux, gnorm, finite
 
 
 class WindowedStep(NamedTuple):
@@ -398,5 +439,5 @@ def rows(method: str, iteration: int, problem: Problem, z, loss, aux, gnorm, fin
     return out
 
 
-__all__ = ["CMAES", "Gradient", "Hybrid", "METHODS", "Random", "WindowedGradient", "WindowedStep", "along", "clipped", "forward_recipe", "injected_among",
-           "iterations_for", "make_optimizer", "norm64", "population_size", "rows", "windowed_gradient", "windows_identity"]
+__all__ = ["CMAES", "Gradient", "Hybrid", "METHODS", "Random", "WindowedGradient", "WindowedStep", "along", "clipped", "compass",
+           "forward_recipe", "generations_for", "injected_among", "iterations_for", "make_optimizer", "norm64", "population_size", "rows", "windowed_gradient", "windows_identity"]

@@ -237,8 +237,10 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     engine = "mjx (gradient)" if method == "gradient" else f"{problem.engine} engine"
     steps = (f"x {problem.n_steps} steps" if len(problem.buckets) == 1 else  # batches of different lengths
              "(" + " + ".join(f"{len(idx)} x {n}" for idx, n in problem.buckets) + " steps)")
+    polished = (f" ({total - t['polish']} generations, then {t['polish']} compass steps of {2 * d} candidates)"
+                if method == "cmaes" and t["polish"] else "")
     print(f"tune.optimize: {method} over {d} parameters, {lam} candidates x {n_sc} scenarios {steps}, "
-          f"{total} iterations, on {D.describe(devs)} ({jax.default_backend()}, {t['precision']}, {engine})", file=sys.stderr)
+          f"{total} iterations{polished}, on {D.describe(devs)} ({jax.default_backend()}, {t['precision']}, {engine})", file=sys.stderr)
     if state is None:
         rng = np.random.default_rng(t["seed"])
         state = {"iteration": 0, "method": method, "search": opt.init(rng), "history": [], "elapsed": 0.0,
@@ -263,7 +265,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
         search, z, loss, aux, gnorm, finite = opt.advance(state["search"])
         dt = time.perf_counter() - t0
         i = state["iteration"]
-        rollouts = (i + 1) * lam * n_sc
+        rollouts = (state["history"][-1]["rollouts"] if state["history"] else 0) + len(z) * n_sc  # a polish step: 2 d
         new_rows = M.rows(method, i, problem, z, loss, aux, gnorm, finite, state["elapsed"] + dt, dt, rollouts)
         state = {**state, "iteration": i + 1, "search": search, "history": state["history"] + new_rows,
                  "elapsed": state["elapsed"] + dt}
