@@ -199,6 +199,10 @@ def test_evaluate_on_every_group_and_both_engines(random_run, capsys):
         assert len(rows) == row.scenarios and rows.force_rms.mean() == pytest.approx(row.force_rms, rel=1e-12)
         assert rows.force_peak.max() == pytest.approx(row.force_peak, rel=1e-12) and rows.falls.sum() == row.falls
     assert not per.duplicated(["group", "scenario", "params"]).any()  # one row per scenario and set
+    terms = [c for c in per.columns if c.startswith("term_")]  # the weighted terms the loss column sums
+    assert {"term_relative_burden", "term_stability", "term_fall"} <= set(terms)  # the CPU default's weights
+    np.testing.assert_allclose(per[terms].sum(axis=1), per.loss, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(df[terms].sum(axis=1), df.loss, rtol=1e-9, atol=1e-12)
     engines = pd.read_csv(out / "engines.csv")
     assert set(engines.engine) == {"mjx", "c"} and set(engines.params) == {"table_iv", "paper", "tuned"}
     for name in ("table_iv", "paper", "tuned"):  # float64, the same closed loop: the engines agree

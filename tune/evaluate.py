@@ -56,17 +56,24 @@ def load_config(out: pathlib.Path) -> dict[str, Any]:
         return C.saved(tomllib.load(f))
 
 
-def _row(group: str, name: str, engine: str, m, loss, cols) -> dict[str, Any]:
+def _row(group: str, name: str, engine: str, m, loss, cols, terms=None, weights=None) -> dict[str, Any]:
+    """A row of the tables: the metrics over the scenarios `cols` selects, and with `terms` (one
+    candidate's cost.loss_terms, per scenario) each weighted term's mean there, `term_<name>`:
+    what the loss column is the sum of."""
     import numpy as np
 
     pick = lambda a: np.asarray(a)[cols]  # noqa: E731
-    return {
+    row = {
         "group": group, "params": name, "engine": engine, "scenarios": int(np.sum(cols)),
         "force_rms": float(np.mean(pick(m.force_rms))), "force_peak": float(np.max(pick(m.force_peak))),
         "balance_rms": float(np.mean(pick(m.balance_rms))), "fall_margin": float(np.min(pick(m.fall_margin))),
         "falls": int(np.sum(pick(m.fell) > 0.5)), "v_ratio": float(np.mean(pick(m.v_ratio))),
         "settle_time": float(np.max(pick(m.settle_time))), "loss": float(np.mean(pick(loss))),
     }
+    for term, value in (terms or {}).items():
+        if getattr(weights, term):
+            row[f"term_{term}"] = float(getattr(weights, term) * np.mean(pick(value)))
+    return row
 
 
 def _upright_change(m, i: int, paper: int, cols) -> dict[str, Any]:
@@ -214,15 +221,18 @@ def evaluate(out: str | pathlib.Path, *, robot=None, engine: str | None = None, 
 
                 plots.animate(tuned, robot, out / "tuned.gif", title="paper scenario, tuned gains")
         paper = list(cands).index("paper")
+        weights = cost.LossWeights(**cfg["weights"])
         for grp in bucket:
             for i, name in enumerate(cands):
-                row = _row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], groups_of == grp)
+                row = _row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], groups_of == grp,
+                           {k: v[i] for k, v in ev.terms.items()}, weights)
                 rows.append({**row, **_upright_change(ev.metrics, i, paper, groups_of == grp)})
         for j, (grp, label) in enumerate(labels):
             one = np.zeros(len(labels), bool)
             one[j] = True
             for i, name in enumerate(cands):
-                row = _row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], one)
+                row = _row(grp, name, engine, jax.tree.map(lambda a, i=i: a[i], ev.metrics), ev.loss[i], one,
+                           {k: v[i] for k, v in ev.terms.items()}, weights)
                 del row["scenarios"]
                 per_scenario.append({"group": grp, "scenario": label, **row})
     df = _in_group_order(pd.DataFrame(rows))
