@@ -94,7 +94,7 @@ def test_cmaes_polish_steps_from_its_best_candidate_inside_the_budget(random_run
     r = _tune([*COMMON, "--method", "cmaes", "--popsize", "4", "--budget", str(budget), "--polish", "1",
                "--out", str(out), "--no-evaluate"])
     assert r.returncode == 0, r.stderr
-    assert f"4 iterations (3 generations, then 1 compass steps of {2 * d} candidates)" in r.stderr
+    assert f"4 iterations (3 generations, then 1 compass step of {2 * d} candidates)" in r.stderr
     h = _history(out)
     assert h.groupby("iteration").size().tolist() == [4, 4, 4, 2 * d]
     assert h.rollouts.max() == budget - 7

@@ -237,7 +237,7 @@ def _optimize(cfg: dict[str, Any], out: pathlib.Path, state, args) -> int:
     engine = "mjx (gradient)" if method == "gradient" else f"{problem.engine} engine"
     steps = (f"x {problem.n_steps} steps" if len(problem.buckets) == 1 else  # batches of different lengths
              "(" + " + ".join(f"{len(idx)} x {n}" for idx, n in problem.buckets) + " steps)")
-    polished = (f" ({total - t['polish']} generations, then {t['polish']} compass steps of {2 * d} candidates)"
+    polished = (f" ({total - t['polish']} generations, then {t['polish']} compass step{'s' * (t['polish'] > 1)} of {2 * d} candidates)"
                 if method == "cmaes" and t["polish"] else "")
     print(f"tune.optimize: {method} over {d} parameters, {lam} candidates x {n_sc} scenarios {steps}, "
           f"{total} iterations{polished}, on {D.describe(devs)} ({jax.default_backend()}, {t['precision']}, {engine})", file=sys.stderr)
