@@ -55,7 +55,7 @@ def plan(cfg: dict[str, Any], n_scenarios: int) -> dict[str, dict[str, int]]:
 
     t = cfg["tune"]
     d = len(t["params"])
-    budget = t["budget"] or t["iterations"] * t["starts"] * n_scenarios
+    budget = C.rollout_budget(t, n_scenarios)
     lam = M.population_size("cmaes", t, d)
     per_iteration = lam * n_scenarios
     iterations = budget // per_iteration

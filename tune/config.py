@@ -147,6 +147,16 @@ def cmaes_popsize(d: int) -> int:
     return 4 + int(3 * math.log(d))
 
 
+def rollout_budget(t: dict[str, Any], n_scenarios: int) -> int:
+    """The black-box methods' rollouts: tune.budget, or (0) the gradient run's iterations x starts x scenarios."""
+    return t["budget"] or t["iterations"] * t["starts"] * n_scenarios
+
+
+def polish_rollouts(t: dict[str, Any], d: int, n_scenarios: int) -> int:
+    """The rollouts of cmaes' tune.polish compass steps (2 d candidates on every scenario each)."""
+    return t["polish"] * 2 * d * n_scenarios
+
+
 CPU_POPSIZE = 2 * cmaes_popsize(len(DEFAULT_PARAMS))  # 24 for the 17 default parameters
 CPU_NAMES = ["paper-hold10s", "turning:2.2kg-x1.8-0.30-turn2s", "turning:1.8kg-x2.0-0.35"]
 CPU_SIZE = {"tune": {"method": "cmaes", "horizon": 0.0, "precision": "float64", "popsize": CPU_POPSIZE,
@@ -315,10 +325,10 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
         cfg[section] = {**spec._asdict(), "names": list(spec.names), "mass_range": list(spec.mass_range)}
     if t["polish"]:
         n_sc = len(cfg["scenarios"]["names"]) + cfg["scenarios"]["n_random"]
-        budget = t["budget"] or t["iterations"] * t["starts"] * n_sc
+        budget, polish = rollout_budget(t, n_sc), polish_rollouts(t, len(names), n_sc)
         lam = t["popsize"] or cmaes_popsize(len(names))
-        if budget - t["polish"] * 2 * len(names) * n_sc < lam * n_sc:
-            raise ValueError(f"tune.polish = {t['polish']} takes {t['polish'] * 2 * len(names) * n_sc} of the budget's "
+        if budget - polish < lam * n_sc:
+            raise ValueError(f"tune.polish = {t['polish']} takes {polish} of the budget's "
                              f"{budget} rollouts ({2 * len(names)} candidates x {n_sc} scenarios a step), leaving "
                              f"CMA-ES no generation of {lam} candidates: raise tune.budget or lower tune.polish")
     return cfg
@@ -335,4 +345,4 @@ def set_spec(section: dict[str, Any]) -> S.SetSpec:
 
 
 __all__ = ["DEFAULT_BOUNDS", "DEFAULT_PARAMS", "METHODS", "OPTIMIZERS", "SCHEDULES", "defaults", "library_defaults",
-           "merge", "resolve", "saved", "set_spec"]
+           "merge", "polish_rollouts", "resolve", "rollout_budget", "saved", "set_spec"]

@@ -46,9 +46,9 @@ def iterations_for(method: str, t: dict[str, Any], d: int, n_scenarios: int) -> 
 def generations_for(method: str, t: dict[str, Any], d: int, n_scenarios: int) -> int:
     """The population iterations (cmaes, random, hybrid) the rollout budget buys after cmaes'
     polish steps (2 d candidates each: CMAES.polish)."""
-    budget = t["budget"] or t["iterations"] * t["starts"] * n_scenarios
+    budget = C.rollout_budget(t, n_scenarios)
     if method == "cmaes":
-        budget -= t["polish"] * 2 * d * n_scenarios
+        budget -= C.polish_rollouts(t, d, n_scenarios)
     return max(1, budget // (population_size(method, t, d) * n_scenarios))
 
 
