@@ -107,17 +107,35 @@ def test_yaw_following_adds_the_human_moment_to_eq_34(robot):
         moment = cp[0] * f[1] - cp[1] * f[0]
         assert float(base.human_yaw_torque(g, q, jnp.asarray(f))) == pytest.approx(moment, rel=1e-9, abs=1e-9)
 
-        def phi_dd(follow_yaw):
+        def phi_dd(follow_yaw, following="always"):
             params = P.as_arrays(P.PAPER._replace(follow_yaw=follow_yaw))
             return float(base.reference(g, params, q, qd, s.wheel_dot + s.q0_dot, s.phi_dot, jnp.zeros(4),
-                                        jnp.asarray(f), jnp.zeros(4)).phi_dd_ref)
+                                        jnp.asarray(f), jnp.zeros(4), following=following).phi_dd_ref)
 
+        k = float(base.switching(P.PAPER, base.object_speed(
+            g, q, qd, K.platform_velocity(g, s.wheel_dot + s.q0_dot)[0], s.phi_dot)))
         off = phi_dd(0.0)
         assert off == pytest.approx(float(base.configuration_acceleration(
-            P.as_arrays(P.PAPER), base.switching(P.PAPER, base.object_speed(
-                g, q, qd, K.platform_velocity(g, s.wheel_dot + s.q0_dot)[0], s.phi_dot)),
-            K.manipulability_grad_q5(g, *K.horizontal_arm(g, q), q[1], q[5]), s.phi_dot)), rel=1e-12, abs=1e-12)
+            P.as_arrays(P.PAPER), k, K.manipulability_grad_q5(g, *K.horizontal_arm(g, q), q[1], q[5]), s.phi_dot)),
+            rel=1e-12, abs=1e-12)
         assert phi_dd(2.5) - off == pytest.approx(2.5 * moment, rel=1e-9, abs=1e-9)
+        # Design.yaw_following 'moving': the same moment weighted by (1 + k) / 2 of eq. (35)
+        assert phi_dd(0.0, "moving") == off
+        assert phi_dd(2.5, "moving") - off == pytest.approx(0.5 * (1 + k) * 2.5 * moment, rel=1e-9, abs=1e-9)
+
+
+def test_moving_yaw_following_is_whole_while_moving_and_none_once_stopped():
+    """(1 + k) / 2 at the switching function's ends (eq. 35): k = +1 fast, -1 at rest."""
+    params = P.as_arrays(P.PAPER._replace(follow_yaw=3.0))
+    fast, still = base.switching(params, jnp.asarray(1.0)), base.switching(params, jnp.asarray(0.0))
+    assert float(base.yaw_following(params, jnp.asarray(0.7), fast)) == pytest.approx(3.0 * 0.7, rel=1e-12)
+    assert abs(float(base.yaw_following(params, jnp.asarray(0.7), still))) < 1e-7
+    assert float(base.yaw_following(params, jnp.asarray(0.7))) == pytest.approx(3.0 * 0.7, rel=1e-12)
+
+
+def test_design_names_a_bad_yaw_following():
+    with pytest.raises(ValueError, match="yaw_following 'sometimes'"):
+        controller_lib.check_design(controller_lib.Design(yaw_following="sometimes"))
 
 
 def test_controller_at_rest_holds_the_robot(robot, controller):

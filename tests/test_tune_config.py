@@ -98,6 +98,7 @@ def test_file_then_flags_override(tmp_path):
     (["--engine", "warp"], "unknown engine 'warp'"),
     (["--gradient-mode", "sideways"], "unknown gradient_mode 'sideways'"),
     (["--controller.manipulability", "root"], "unknown manipulability reading 'root'"),
+    (["--controller.yaw_following", "sometimes"], "unknown yaw_following 'sometimes'; known: always, moving"),
     (["--truncate-every", "-1"], "tune.truncate_every must be a non-negative integer"),
     (["--popsize", "-2"], "tune.popsize must be a non-negative integer"),
     (["--covariance", "sep"], "unknown covariance 'sep'; known: full, diagonal"),

@@ -45,6 +45,7 @@ compilation (every mistake a one-line ValueError naming the key or value).
     turn_limit = "auto"          # auto | inf | rad/s^2: the bound on eq. (34)'s phi''_ref (auto: 20 on unlimited wheels)
     rtob_gravity = "upright"     # upright | roll: the gravity in the RTOB's model (roll: the body rolled by the IMU's roll)
     torque_limit = "rated"       # rated | plant: the torques the controller saturates at (plant: none on the ideal robot)
+    yaw_following = "always"     # always | moving: the yaw following after the stop too, or only while the object moves ((1 + k) / 2)
 
     [scenarios]                  # twmm_jax.scenarios.SetSpec fields: what is trained on
     names = ["paper"]

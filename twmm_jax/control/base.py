@@ -12,6 +12,8 @@ import jax.numpy as jnp
 from twmm_jax import kinematics as K
 from twmm_jax.control.params import Params
 
+YAW_FOLLOWING = ("always", "moving")  # when yaw_following acts (controller.Design.yaw_following)
+
 
 class BaseReference(NamedTuple):
     """The wheels' acceleration references and what they were made from."""
@@ -56,11 +58,14 @@ def human_yaw_torque(geom: K.Geometry, q: jax.Array, f_hum: jax.Array) -> jax.Ar
     return cp[0] * f_hum[1] - cp[1] * f_hum[0]
 
 
-def yaw_following(params: Params, tau_hum: jax.Array) -> jax.Array:
+def yaw_following(params: Params, tau_hum: jax.Array, k: jax.Array | None = None) -> jax.Array:
     """The yaw half of the following law (not in the paper): phi'' += follow_yaw tau_hum, the
     platform turning toward the human's lateral pull as a body of yaw inertia 1 / follow_yaw would,
-    damped by eq. (34)'s K_v^phi. 0 (the paper's controller, the default): off."""
-    return params.follow_yaw * tau_hum
+    damped by eq. (34)'s K_v^phi. 0 (the paper's controller, the default): off. With k, the
+    switching function (35), weighted by (1 + k) / 2: whole while the object moves, none once it
+    has stopped (controller.Design.yaw_following 'moving')."""
+    follow = params.follow_yaw * tau_hum
+    return follow if k is None else 0.5 * (1.0 + k) * follow
 
 
 def object_speed(geom: K.Geometry, q: jax.Array, q_dot: jax.Array, v_p: jax.Array, phi_dot: jax.Array) -> jax.Array:
@@ -95,6 +100,7 @@ def reference(
     arm_qdd: jax.Array,
     reading: str = "det",
     turn_limit: float = float("inf"),
+    following: str = "always",
 ) -> BaseReference:
     """Wheel acceleration references, eqs. (33)-(38).
 
@@ -109,6 +115,7 @@ def reference(
       arm_qdd: (4,) the arm's q1''..q4'' references.
       reading: the reading of V in eq. (33), 'det' (as printed) or 'sqrt' (kinematics.manipulability).
       turn_limit: the bound on |phi''_ref|, rad/s^2 (controller.Design.turn_limit); inf: eq. (34) as printed.
+      following: when the yaw following acts, one of YAW_FOLLOWING (controller.Design.yaw_following).
     """
     c = K.chain(geom, q)  # one evaluation of the chain for every quantity below
     q = c.q
@@ -121,7 +128,8 @@ def reference(
     l1, l2 = K.horizontal_arm(geom, c)
     v_man = K.manipulability(geom, l1, l2, q[1], q[5], reading)
     dv = K.manipulability_grad_q5(geom, l1, l2, q[1], q[5], reading)
-    phi_dd = configuration_acceleration(params, k, dv, phi_dot) + yaw_following(params, human_yaw_torque(geom, c, f_hum))
+    tau_hum = human_yaw_torque(geom, c, f_hum)
+    phi_dd = configuration_acceleration(params, k, dv, phi_dot) + yaw_following(params, tau_hum, k if following == "moving" else None)
     phi_dd = limit_turn(phi_dd, turn_limit)
 
     # body stabilisation, eqs. (36)-(38), on the pendulum evaluated where the robot is

@@ -33,6 +33,7 @@ class Plant(NamedTuple):
 
 
 RTOB_GRAVITY = ("upright", "roll")  # Design.rtob_gravity
+YAW_FOLLOWING = base.YAW_FOLLOWING  # Design.yaw_following
 TORQUE_LIMITS = ("rated", "plant")  # Design.torque_limit
 SATURATIONS = ("balance_first", "per_joint")
 # The bound on |phi''_ref| that Design.turn_limit = "auto" sets where the wheels have no torque limit
@@ -71,6 +72,12 @@ class Design(NamedTuple):
       model: a controller without limits). The two are one on the modelled robot. Not in the paper:
       on the ideal robot, once both wheels leave the floor, unlimited wheel and arm torques grow
       every step until the simulation diverges (docs/fidelity.md, "Rated torques on the ideal robot").
+    yaw_following: when the yaw half of the following law (base.yaw_following, not in the paper;
+      off in the working gains) acts. 'always' (the default): carrying and after the stop alike;
+      'moving': weighted by (1 + k) / 2 of the switching function (35), whole while the object
+      moves, none once it has stopped (k = -1), where eq. (34) turns the platform across the object
+      and the following, turning it back toward the human's pull, holds it in a balance short of
+      the turn (docs/tuning.md, "The yaw following against the reconfiguration").
     """
 
     manipulability: str = "det"
@@ -78,6 +85,7 @@ class Design(NamedTuple):
     turn_limit: float | str = "auto"
     rtob_gravity: str = "upright"
     torque_limit: str = "rated"
+    yaw_following: str = "always"
 
 
 def check_design(design: Design) -> Design:
@@ -94,6 +102,8 @@ def check_design(design: Design) -> Design:
         raise ValueError(f"unknown rtob_gravity {design.rtob_gravity!r}; known: {', '.join(RTOB_GRAVITY)}")
     if design.torque_limit not in TORQUE_LIMITS:
         raise ValueError(f"unknown torque_limit {design.torque_limit!r}; known: {', '.join(TORQUE_LIMITS)}")
+    if design.yaw_following not in YAW_FOLLOWING:
+        raise ValueError(f"unknown yaw_following {design.yaw_following!r}; known: {', '.join(YAW_FOLLOWING)}")
     return design
 
 
@@ -270,7 +280,7 @@ def _step(plant: Plant, design: Design, params: Params, state: ControllerState, 
 
     arm_ref = arm.reference(geom, params, c, qd, f_hat, state.x_rest)
     base_ref = base.reference(geom, params, c, qd, wheel, s.phi_dot, load, f_hat, arm_ref.qdd_ref,
-                              design.manipulability, turn_limit_for(plant, design))
+                              design.manipulability, turn_limit_for(plant, design), design.yaw_following)
 
     # disturbance observer -> torques
     dob, tau_dis = observers.dob_update(state.dob, state.tau, rates, jn, params.g_dob, plant.dt)
