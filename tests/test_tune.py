@@ -65,7 +65,7 @@ def test_run_writes_its_outputs(random_run):
     cfg = tomllib.loads((out / O.CONFIG).read_text())
     assert cfg["tune"]["engine"] == "c"  # auto, resolved on this CPU and written
     assert cfg["controller"] == {"manipulability": "det", "saturation": "balance_first", "turn_limit": "auto",
-                                 "rtob_gravity": "upright", "torque_limit": "rated"}
+                                 "rtob_gravity": "upright", "torque_limit": "rated", "yaw_following": "always"}
     for png in ("loss_curves.png", "paper_vs_tuned.png"):
         assert (out / png).stat().st_size > 0
     assert "c engine" in r.stderr

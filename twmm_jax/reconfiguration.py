@@ -23,15 +23,20 @@ from twmm_jax.after_stop import gain_sets
 DESIGNS = ("always", "moving")  # controller.Design.yaw_following, the columns' order
 
 
+def k_at_rest(p) -> float:
+    """The switching function (35) at v = 0: -1 for a sharp switch, nearer 0 for a soft one."""
+    from twmm_jax.control import base
+
+    return float(base.switching(p, 0.0))
+
+
 def rest_ratio(p) -> float:
-    """follow_yaw / (|k| config_kp), k the switching function (35) at rest (v = 0)."""
-    import math
-
-    k_rest = abs(math.tanh(0.5 * p.alpha * (0.0 - p.v_a)))
-    return p.follow_yaw / (k_rest * p.config_kp) if k_rest * p.config_kp > 0 else math.inf
+    """follow_yaw / (|k| config_kp), k the switching function (35) at rest (k_at_rest)."""
+    pull = abs(k_at_rest(p)) * p.config_kp
+    return p.follow_yaw / pull if pull > 0 else float("inf")
 
 
-def paper_metrics(robot, sets: dict, following: str, scenario: str = "paper"):
+def scenario_metrics(robot, sets: dict, following: str, scenario: str = "paper"):
     """{name: (RMS human force N, V end / V moving, fell)} on a named scenario (scenarios.named:
     the paper's whole one by default)."""
     import jax
@@ -55,14 +60,12 @@ def paper_metrics(robot, sets: dict, following: str, scenario: str = "paper"):
 def table(robot, sets: dict):
     """A DataFrame: per gain set its follow_yaw, config_kp, k at rest, the ratio, and per design
     the paper scenario's RMS force, V end / V moving and fall."""
-    import math
-
     import pandas as pd
 
     rows = {name: {"gains": name, "follow_yaw": p.follow_yaw, "config_kp": p.config_kp,
-                   "k_rest": -abs(math.tanh(0.5 * p.alpha * p.v_a)), "ratio": rest_ratio(p)} for name, p in sets.items()}
+                   "k_rest": k_at_rest(p), "ratio": rest_ratio(p)} for name, p in sets.items()}
     for following in DESIGNS:
-        for name, (f, v, fell) in paper_metrics(robot, sets, following).items():
+        for name, (f, v, fell) in scenario_metrics(robot, sets, following).items():
             rows[name].update({f"force_{following}": f, f"v_ratio_{following}": v, f"fell_{following}": fell})
     return pd.DataFrame(list(rows.values()))
 
